@@ -1,0 +1,45 @@
+# The two commands of the README, and what stands behind them.
+#   make demo    set up .venv and run the main job on the simulated testbed
+#   make test    set up .venv with the test tools and run the fast test suite (what CI runs)
+#   make test-all  also the slow end-to-end checks
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+PIP    := $(BIN)/python -m pip
+# torch, when an extra asks for it, is pinned to 2.13.0 in pyproject.toml: that pin takes the
+# CPU build; an open range would pull a CUDA build of several GB.
+
+.PHONY: demo test test-all lint bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --quiet --upgrade pip
+
+# One stamp per set of extras, redone when pyproject.toml changes.
+$(VENV)/.stamp-core: pyproject.toml | $(BIN)/python
+	$(PIP) install --quiet -e .
+	touch $@
+
+$(VENV)/.stamp-dev: pyproject.toml | $(BIN)/python
+	$(PIP) install --quiet -e '.[dev]'
+	touch $@
+
+demo: $(VENV)/.stamp-core
+	$(BIN)/aerosafe validate protocols/*.yaml
+	$(BIN)/aerosafe plan protocols/quickstart.yaml
+
+test: $(VENV)/.stamp-dev
+	$(BIN)/python -m pytest -m "not slow and not hardware" -q
+
+test-all: $(VENV)/.stamp-dev
+	$(BIN)/python -m pytest -q
+
+lint: $(VENV)/.stamp-dev
+	$(BIN)/ruff check aerosafe_daq tests benchmarks
+
+bench: $(VENV)/.stamp-dev
+	@for b in benchmarks/bench_*.py; do $(BIN)/python $$b; done
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis

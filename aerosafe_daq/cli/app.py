@@ -1,0 +1,39 @@
+"""The root of the ``aerosafe`` command."""
+
+from __future__ import annotations
+
+import typer
+
+from .. import __version__
+from . import plan as plan_commands
+from .common import state
+
+app = typer.Typer(
+    name="aerosafe",
+    help="Cough-aerosol experiments on a robotic testbed: protocol, run, analyse, place.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"aerosafe {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                 help="Print the version and exit."),
+) -> None:
+    state["debug"] = debug
+
+
+plan_commands.register(app)
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,216 @@
+"""Load protocol, testbed and device-profile files; every problem becomes ``file:line:col``.
+
+``load_protocol(path)`` is the one call the CLI and the engine make: it reads the protocol,
+the testbed and profile it names (paths relative to the protocol), validates all three,
+checks them against each other, expands the trials and returns a :class:`Plan` -- or raises
+one :class:`ProtocolError` listing every problem found in any of the files.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, TypeAdapter, ValidationError
+
+from ..errors import Problem, ProtocolError
+from .expand import Expander, check_all_cell
+from .model import Entry, Protocol
+from .plan import COUGHER_ROLES, Plan
+from .profile import DeviceProfile, check_profile
+from .source import Source, read_yaml
+from .testbed import Testbed, check_testbed
+
+_ENTRY = TypeAdapter(Entry)
+_PLACEHOLDER_TRIALS = [{"prompt": "placeholder"}]
+
+
+def load_testbed(path: str | Path, name: str | None = None) -> Testbed:
+    source = _mapping(read_yaml(path, name), "a testbed")
+    testbed, problems = validate(Testbed, source)
+    if testbed is not None:
+        problems += check_testbed(testbed, source)
+    _raise(problems)
+    return testbed
+
+
+def load_profile(path: str | Path, testbed: Testbed | None = None,
+                 name: str | None = None) -> DeviceProfile:
+    source = _mapping(read_yaml(path, name), "a device profile")
+    profile, problems = validate(DeviceProfile, source)
+    if profile is not None and testbed is not None:
+        problems += check_profile(profile, source, testbed)
+    _raise(problems)
+    return profile
+
+
+def load_protocol(path: str | Path) -> Plan:
+    """Read, check and expand a protocol file into a Plan."""
+    path = Path(path)
+    source = _mapping(read_yaml(path, str(path)), "a protocol")
+    protocol, problems = validate(Protocol, source)
+    entries: list[tuple[int, Any]] | None = None
+    if protocol is None:  # still check what can be checked, so all problems come at once
+        protocol, entries = _partial(source)
+    else:
+        entries = list(enumerate(protocol.trials))
+    testbed = _load_ref(source, "testbed", path, problems, load_testbed)
+    profile = _load_ref(source, "devices", path, problems,
+                        lambda target, name: load_profile(target, testbed, name))
+    if protocol is None or testbed is None or profile is None:
+        _raise(problems)
+        raise AssertionError("unreachable: a file failed to load without a problem")
+    problems += _check_roles(profile, testbed, source)
+    problems += check_all_cell(protocol, source)
+    expander = Expander(protocol, source, testbed, profile)
+    steps = expander.run(entries)
+    problems += expander.problems
+    _raise(problems)
+    speeds = {agent: getattr(profile.entry(f"{agent}.rover"), "speed", 0.0)
+              for agent in ("cougher", "purifier")}
+    plan = Plan(name=protocol.name, seed=protocol.seed, steps=steps, testbed=testbed,
+                purifier_model=profile.purifier_model(), rover_speed_m_per_s=speeds,
+                skipped=expander.skipped, protocol=protocol, profile=profile)
+    plan.protocol_hash = _hash(protocol, testbed, profile, plan)
+    return plan
+
+
+def validate(model: type[BaseModel], source: Source) -> tuple[Any, list[Problem]]:
+    """Validate ``source.data`` as ``model``; problems at the lines where they were written."""
+    notes: dict = {}
+    try:
+        return model.model_validate(source.data, context={"suggestions": notes}), []
+    except ValidationError as exc:
+        return None, [_problem(source, error, notes) for error in exc.errors()]
+
+
+def _partial(source: Source) -> tuple[Protocol | None, list[tuple[int, Any]]]:
+    """The protocol's header and each trial entry that validates on its own."""
+    data = source.data
+    try:
+        header = Protocol.model_validate({**data, "trials": _PLACEHOLDER_TRIALS})
+    except ValidationError:
+        return None, []
+    entries = []
+    raw = data.get("trials")
+    for i, item in enumerate(raw if isinstance(raw, list) else []):
+        try:
+            entries.append((i, _ENTRY.validate_python(item)))
+        except ValidationError:
+            continue
+    return header, entries
+
+
+def _load_ref(source: Source, key: str, protocol_path: Path, problems: list[Problem],
+              load: Any) -> Any:
+    ref = source.get((key,))
+    if not isinstance(ref, str):
+        return None  # reported by validation
+    target = Path(ref) if Path(ref).is_absolute() else protocol_path.parent / ref
+    if not target.is_file():
+        problems.append(source.problem((key,), f"{key} file {ref!r} not found "
+                                       f"(looked for {target})"))
+        return None
+    try:
+        return load(target, str(target))
+    except ProtocolError as exc:
+        problems += exc.problems
+        return None
+
+
+def _check_roles(profile: DeviceProfile, testbed: Testbed, source: Source) -> list[Problem]:
+    name = source.get(("devices",))
+    problems = [source.problem(("devices",), f"device profile {name!r} has no driver for sensor "
+                               f"{s.id!r} of testbed {testbed.name!r}")
+                for s in testbed.sensors if profile.entry(f"sensors.{s.id}") is None]
+    missing = [r for r in COUGHER_ROLES if profile.entry(r) is None]
+    if missing:
+        problems.append(source.problem(("devices",), f"device profile {name!r} lacks "
+                                       f"{', '.join(repr(m) for m in missing)}, which every "
+                                       "trial needs"))
+    return problems
+
+
+_MESSAGES = {
+    "dict_type": "expected a mapping (key: value)",
+    "model_type": "expected a mapping (key: value)",
+    "model_attributes_type": "expected a mapping (key: value)",
+    "list_type": "expected a list",
+    "string_type": "expected text",
+    "int_type": "expected a whole number",
+    "int_from_float": "expected a whole number",
+    "int_parsing": "expected a whole number",
+    "bool_type": "expected true or false",
+    "bool_parsing": "expected true or false",
+    "float_type": "expected a number",
+    "float_parsing": "expected a number",
+}
+
+
+def _problem(source: Source, error: dict, notes: dict) -> Problem:
+    loc = tuple(error["loc"])
+    path = source.data_path(loc)
+    kind = error["type"]
+    if kind == "extra_forbidden":
+        key = loc[-1]
+        close, allowed = notes.get((id(source.get(path[:-1])), key), (None, []))
+        hint = (f" (did you mean {close!r}?)" if close else
+                f" (allowed here: {', '.join(allowed)})" if allowed else "")
+        return source.problem(path, f"unknown key {key!r}{hint}", key=True)
+    if kind == "missing":
+        return source.problem(path, f"missing required key {loc[-1]!r}")
+    if kind in ("value_error", "assertion_error"):
+        message = error["msg"].split(", ", 1)[1] if ", " in error["msg"] else error["msg"]
+        return source.problem(path, message)
+    where = _dotted(path)
+    ctx = error.get("ctx") or {}
+    if kind == "union_tag_invalid":
+        message = (f"{ctx.get('discriminator', 'tag')} {ctx.get('tag')!r} is not one of "
+                   f"{ctx.get('expected_tags')}")
+    elif kind == "union_tag_not_found":
+        message = f"missing {ctx.get('discriminator', 'tag')}"
+    elif kind == "literal_error":
+        message = f"{error['input']!r} is not {ctx.get('expected')}"
+    elif kind in _MESSAGES:
+        message = f"{_MESSAGES[kind]}, got {_show(error.get('input'))}"
+    else:
+        message = error["msg"]
+    return source.problem(path, f"{where}: {message}" if where else message)
+
+
+def _dotted(path: tuple) -> str:
+    out = ""
+    for part in path:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _mapping(source: Source, what: str) -> Source:
+    if not isinstance(source.data, dict):
+        kind = type(source.data).__name__
+        raise ProtocolError([Problem(source.name, *source.where(()),
+                                     f"expected {what}: a mapping of keys, found a {kind}")])
+    return source
+
+
+def _raise(problems: list[Problem]) -> None:
+    if problems:
+        raise ProtocolError(problems)
+
+
+def _hash(protocol: Protocol, testbed: Testbed, profile: DeviceProfile, plan: Plan) -> str:
+    resolved = {
+        "protocol": protocol.model_dump(mode="json"),
+        "testbed": testbed.model_dump(mode="json"),
+        "devices": profile.model_dump(mode="json"),
+        "order": [t.to_dict() for t in plan.trials],
+    }
+    text = json.dumps(resolved, sort_keys=True, separators=(",", ":"))
+    return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
