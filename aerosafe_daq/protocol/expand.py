@@ -190,7 +190,7 @@ class Expander:
 
         ac = self._ac(*self._get(values, "ac"), entry_loc)
         purifier = self._purifier(*self._get(values, "purifier"), entry_loc)
-        if purifier.power and not purifier.policy:
+        if purifier.power and purifier.cell is not None:  # None: 'all' outside a sweep
             _, ploc = self._get(values, "purifier")
             ploc = ploc + ("cell",) if ploc else None
             self._check_cell(purifier.cell, ploc, layout, "purifier cell", entry_loc, skippable)

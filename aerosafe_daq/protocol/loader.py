@@ -87,14 +87,33 @@ def validate(model: type[BaseModel], source: Source) -> tuple[Any, list[Problem]
 
 
 def _partial(source: Source) -> tuple[Protocol | None, list[tuple[int, Any]]]:
-    """The protocol's header and each trial entry that validates on its own."""
-    data = source.data
-    try:
-        header = Protocol.model_validate({**data, "trials": _PLACEHOLDER_TRIALS})
-    except ValidationError:
+    """The protocol's header and each trial entry that validates on its own.
+
+    Used when the whole file does not validate, so that the trials can still be checked
+    against the testbed and every problem is reported in one go. Header fields that failed
+    are left out (their problems are already reported); the built-in defaults stand in.
+    """
+    data = dict(source.data)
+    data["trials"] = _PLACEHOLDER_TRIALS
+    header = None
+    for _ in range(3):
+        try:
+            header = Protocol.model_validate(data)
+            break
+        except ValidationError as exc:
+            for error in exc.errors():
+                loc = error["loc"]
+                if loc and loc[0] == "defaults" and len(loc) > 1 and isinstance(
+                        data.get("defaults"), dict):
+                    data["defaults"] = {k: v for k, v in data["defaults"].items() if k != loc[1]}
+                elif loc and loc[0] in ("defaults", "seed", "description"):
+                    data.pop(loc[0], None)
+                else:
+                    return None, []  # name, testbed or devices: nothing to check against
+    if header is None:
         return None, []
     entries = []
-    raw = data.get("trials")
+    raw = source.data.get("trials")
     for i, item in enumerate(raw if isinstance(raw, list) else []):
         try:
             entries.append((i, _ENTRY.validate_python(item)))
@@ -166,11 +185,11 @@ def _problem(source: Source, error: dict, notes: dict) -> Problem:
         return source.problem(path, message)
     where = _dotted(path)
     ctx = error.get("ctx") or {}
+    tag = str(ctx.get("discriminator", "tag")).strip("'")
     if kind == "union_tag_invalid":
-        message = (f"{ctx.get('discriminator', 'tag')} {ctx.get('tag')!r} is not one of "
-                   f"{ctx.get('expected_tags')}")
+        message = f"{tag} {ctx.get('tag')!r} is not one of {ctx.get('expected_tags')}"
     elif kind == "union_tag_not_found":
-        message = f"missing {ctx.get('discriminator', 'tag')}"
+        message = f"missing {tag!r}"
     elif kind == "literal_error":
         message = f"{error['input']!r} is not {ctx.get('expected')}"
     elif kind in _MESSAGES:

@@ -101,7 +101,7 @@ class Testbed(Model):
     sensors: Annotated[list[Sensor], Field(min_length=1)]
     ac: AcUnit | None = None
     exhaust: Exhaust | None = None
-    leakage: Rate = 0.0
+    leakage: Rate = "0 /h"
     """Air lost through the envelope, as a rate (``0.3 /h``); kept in 1/s."""
     outlets: list[Outlet] = []
     furniture: list[Furniture] = []

@@ -1,0 +1,72 @@
+"""Shared fixtures: a scratch folder laid out like ``protocols/`` for writing test files."""
+
+from __future__ import annotations
+
+import shutil
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from aerosafe_daq.errors import ProtocolError
+
+REPO = Path(__file__).resolve().parents[1]
+PROTOCOLS = REPO / "protocols"
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--hardware", action="store_true",
+                     help="also run tests/hardware against real devices")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if config.getoption("--hardware"):
+        return
+    skip = pytest.mark.skip(reason="needs real devices: run with --hardware")
+    for item in items:
+        if "hardware" in item.keywords:
+            item.add_marker(skip)
+
+
+class Lab:
+    """A temporary protocols/ folder with the shipped testbeds and device profiles."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        shutil.copytree(PROTOCOLS / "testbeds", root / "testbeds")
+        shutil.copytree(PROTOCOLS / "devices", root / "devices")
+
+    def write(self, name: str, text: str | bytes) -> Path:
+        path = self.root / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(text, bytes):
+            path.write_bytes(text)
+        else:
+            path.write_text(textwrap.dedent(text).lstrip("\n"))
+        return path
+
+
+@pytest.fixture
+def lab(tmp_path: Path) -> Lab:
+    return Lab(tmp_path)
+
+
+def line_of(path: Path, snippet: str) -> int:
+    """1-based line of the first line of ``path`` containing ``snippet``."""
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if snippet in line:
+            return number
+    raise AssertionError(f"{snippet!r} not in {path}")
+
+
+def problems_of(load, *args) -> list:
+    with pytest.raises(ProtocolError) as info:
+        load(*args)
+    return info.value.problems
+
+
+def assert_problem(problems: list, path: Path, line: int, fragment: str) -> None:
+    """One problem is in ``path`` at ``line`` and its message contains ``fragment``."""
+    hits = [p for p in problems if p.file == str(path) and p.line == line and fragment in p.message]
+    shown = "\n".join(str(p) for p in problems)
+    assert hits, f"no problem at {path}:{line} containing {fragment!r}; got:\n{shown}"
