@@ -39,7 +39,7 @@ lint: $(VENV)/.stamp-dev
 	$(BIN)/ruff check aerosafe_daq tests benchmarks
 
 bench: $(VENV)/.stamp-dev
-	@for b in benchmarks/bench_*.py; do $(BIN)/python $$b; done
+	@for b in benchmarks/bench_*.py; do [ -e "$$b" ] || continue; $(BIN)/python $$b; done
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

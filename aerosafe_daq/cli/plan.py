@@ -70,7 +70,7 @@ def plan(
 def plan_json(plan: Plan) -> dict:
     est = estimate(plan)
     trials = []
-    for trial, trial_est in zip(plan.trials, est.trials):
+    for trial, trial_est in zip(plan.trials, est.trials, strict=True):
         trials.append({**trial.to_dict(), "travel_s": trial_est.travel_s,
                        "estimate_max_s": trial_est.max_s, "estimate_min_s": trial_est.min_s})
     return {
@@ -95,7 +95,7 @@ def print_plan(plan: Plan) -> None:
     for column in columns:
         table.add_column(column, justify="right" if column == "#" else "left", no_wrap=True)
     prompts = {p.before_trial: p for p in plan.prompts}
-    for trial, trial_est in zip(plan.trials, est.trials):
+    for trial, trial_est in zip(plan.trials, est.trials, strict=True):
         cough = trial.cough
         coughs = f"{cough.count}x{cough.duration_s:g}s" + (
             f" /{short_duration(cough.interval_s)}" if cough.count > 1 else "")

@@ -17,8 +17,8 @@ from ..errors import Problem
 from .model import (
     AcSpec,
     CoughSpec,
-    Protocol,
     PromptEntry,
+    Protocol,
     PurifierSpec,
     SettleBaseline,
     SweepEntry,
@@ -113,7 +113,8 @@ class Expander:
                 continue
             if fields is not None:
                 resolved.append((fields, levels))
-        runs = [(dict(f, entry=i, repeat=r), lv) for r in range(entry.repeats) for f, lv in resolved]
+        runs = [(dict(fields, entry=i, repeat=r), levels)
+                for r in range(entry.repeats) for fields, levels in resolved]
         rng = random.Random(f"aerosafe/{self.protocol.seed}/{i}")
         if entry.order == "shuffled":
             rng.shuffle(runs)

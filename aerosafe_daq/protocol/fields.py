@@ -135,9 +135,9 @@ def _as_list(value: Any) -> Any:
 
 def _as_cell_list(value: Any) -> Any:
     # [1, 2] is one cell; [[1, 2], [0, 0]] is a list of cells; "all" stands alone.
-    if isinstance(value, list) and value and all(not isinstance(v, (list, dict)) for v in value):
-        if len(value) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
-            return [value]
+    if isinstance(value, list) and len(value) == 2 and all(
+            isinstance(v, int) and not isinstance(v, bool) for v in value):
+        return [value]
     return _as_list(value)
 
 

@@ -44,19 +44,16 @@ class Source:
         path = self.data_path(loc)
         if key and path in self.keys:
             return self.keys[path]
-        best = self.values.get((), (1, 1))
         for end in range(len(path), 0, -1):
             if path[:end] in self.values:
                 return self.values[path[:end]]
-        return best
+        return self.values.get((), (1, 1))
 
     def data_path(self, loc: Path_) -> Path_:
         """``loc`` without the parts that do not exist in the document."""
         node, path = self.data, ()
         for part in loc:
-            if isinstance(node, dict) and _has_key(node, part):
-                node, path = node[part], path + (part,)
-            elif isinstance(node, list) and isinstance(part, int) and 0 <= part < len(node):
+            if _contains(node, part):
                 node, path = node[part], path + (part,)
         return path
 
@@ -68,13 +65,17 @@ class Source:
         """The raw value at ``loc``, or ``default`` when the path does not exist."""
         node = self.data
         for part in loc:
-            if isinstance(node, dict) and _has_key(node, part):
-                node = node[part]
-            elif isinstance(node, list) and isinstance(part, int) and 0 <= part < len(node):
-                node = node[part]
-            else:
+            if not _contains(node, part):
                 return default
+            node = node[part]
         return node
+
+
+def _contains(node: Any, part: Any) -> bool:
+    """Whether ``node[part]`` exists: a key of a mapping or an index of a list."""
+    if isinstance(node, dict):
+        return _has_key(node, part)
+    return isinstance(node, list) and isinstance(part, int) and 0 <= part < len(node)
 
 
 def _has_key(mapping: dict, key: Any) -> bool:
@@ -160,8 +161,9 @@ class _Converter:
             if id(node) in active:
                 raise self.fail(path, "a YAML alias refers to itself")
             active = active | {id(node)}
-        if path == () and hasattr(node, "lc"):
-            self.source.values[()] = (node.lc.line + 1, node.lc.col + 1)
+        lc = getattr(node, "lc", None)
+        if path == () and isinstance(getattr(lc, "line", None), int):
+            self.source.values[()] = (lc.line + 1, (lc.col or 0) + 1)
         if isinstance(node, CommentedMap):
             out: dict[Any, Any] = {}
             for key, value in node.items():

@@ -220,7 +220,7 @@ def check_testbed(testbed: Testbed, source: Source) -> list[Problem]:
     for where, items in [(("furniture",), testbed.furniture),
                          *((("layouts", k), v) for k, v in testbed.layouts.items())]:
         for i, item in enumerate(items):
-            if any(lo >= hi for lo, hi in zip(item.min_m, item.max_m)):
+            if any(lo >= hi for lo, hi in zip(item.min_m, item.max_m, strict=True)):
                 problems.append(source.problem(
                     (*where, i, "max_m"), f"furniture {item.name!r}: max_m must exceed min_m"))
             problems += _check_inside(testbed, source, (*where, i, "min_m"), item.min_m)
@@ -252,7 +252,7 @@ def _outside(testbed: Testbed, cell: tuple[int, int]) -> str:
 
 def _check_inside(testbed: Testbed, source: Source, loc: tuple, point: Vec3) -> list[Problem]:
     size = testbed.room.size_m
-    if all(0 <= p <= s for p, s in zip(point, size)):
+    if all(0 <= p <= s for p, s in zip(point, size, strict=True)):
         return []
     return [source.problem(loc, f"point {list(point)} is outside the room "
                                 f"(0-{size[0]:g} x 0-{size[1]:g} x 0-{size[2]:g} m)")]

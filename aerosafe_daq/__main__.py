@@ -1,0 +1,5 @@
+"""``python -m aerosafe_daq`` is the ``aerosafe`` command."""
+
+from .cli import main
+
+main()
