@@ -6,6 +6,7 @@ import typer
 
 from .. import __version__
 from . import plan as plan_commands
+from . import sim as sim_commands
 from .common import state
 
 app = typer.Typer(
@@ -33,6 +34,7 @@ def root(
 
 
 plan_commands.register(app)
+sim_commands.register(app)
 
 
 def main() -> None:

@@ -41,10 +41,23 @@ class Vent:
     efficiency: float = 0.0
 
 
+SINK_STEP_S = 1.5
+"""A sink's voxels hold at least this many seconds of its flow (see ``VoxelRoom.region``)."""
+
+
+def vent_cells(room: VoxelRoom, vent: Vent) -> tuple[np.ndarray, np.ndarray]:
+    """The air voxels a vent draws from and blows into."""
+    volume = vent.flow_m3_per_s * SINK_STEP_S
+    return room.region(vent.intake, volume), room.region(vent.outlet, volume / 4)
+
+
 @dataclass(frozen=True)
 class Exhaust:
     flow_m3_per_s: float
     box: Box
+
+    def cells(self, room: VoxelRoom) -> np.ndarray:
+        return room.region(self.box, self.flow_m3_per_s * SINK_STEP_S)
 
 
 @dataclass(frozen=True)
@@ -94,12 +107,12 @@ def _sources(room: VoxelRoom, config: AirConfig) -> np.ndarray:
     source = np.zeros(room.n)
     v = room.voxel_m3
     for vent in config.vents:
-        intake, outlet = room.box_cells(vent.intake), room.box_cells(vent.outlet)
+        intake, outlet = vent_cells(room, vent)
         source[intake] -= vent.flow_m3_per_s / (len(intake) * v)
         source[outlet] += vent.flow_m3_per_s / (len(outlet) * v)
     fluid = np.flatnonzero(room.fluid.ravel())
     for exhaust in config.exhausts:
-        cells = room.box_cells(exhaust.box)
+        cells = exhaust.cells(room)
         source[cells] -= exhaust.flow_m3_per_s / (len(cells) * v)
         source[fluid] += exhaust.flow_m3_per_s / (len(fluid) * v)  # infiltration makes it up
     return source.reshape(room.shape)

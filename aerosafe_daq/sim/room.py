@@ -72,6 +72,24 @@ class VoxelRoom:
             return np.array([self.nearest_air(centre)])
         return np.flatnonzero(mask)
 
+    def region(self, box: Box, min_volume_m3: float = 0.0) -> np.ndarray:
+        """Air voxels of a box, grown by neighbours until they hold ``min_volume_m3``.
+
+        A sink must be able to draw its flow for a whole step from the voxels it acts on;
+        on a coarse grid the box alone may be too small.
+        """
+        cells = self.box_cells(box)
+        mask = np.zeros(self.shape, dtype=bool)
+        mask.ravel()[cells] = True
+        fluid = self.fluid
+        while mask.sum() * self.voxel_m3 < min_volume_m3 and mask.sum() < fluid.sum():
+            grown = mask.copy()
+            for axis in range(3):
+                grown |= np.roll(mask, 1, axis) & _not_wrapped(self.shape, axis, 1)
+                grown |= np.roll(mask, -1, axis) & _not_wrapped(self.shape, axis, -1)
+            mask = grown & fluid
+        return np.flatnonzero(mask)
+
     def voxel_of(self, point: np.ndarray) -> tuple[int, int, int]:
         index = np.floor(np.asarray(point, float) / self.h).astype(int)
         index = np.clip(index, 0, np.array(self.shape) - 1)
@@ -129,3 +147,12 @@ class VoxelRoom:
                 cols.append(index)
                 vals.append(w / total)
         return sparse.csr_matrix((vals, (rows, cols)), shape=(len(points), self.n))
+
+
+def _not_wrapped(shape: tuple[int, int, int], axis: int, shift: int) -> np.ndarray:
+    """Mask that removes what ``np.roll`` carried round from the opposite face."""
+    keep = np.ones(shape, dtype=bool)
+    index = [slice(None)] * 3
+    index[axis] = 0 if shift > 0 else -1
+    keep[tuple(index)] = False
+    return keep

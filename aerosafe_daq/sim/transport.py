@@ -22,7 +22,8 @@ outlets blow out what the intake drew in (less what the filter kept); leakage an
 infiltration bring clean air. Gathering is not locally conservative, so each step ends by
 scaling the field to the mass it must hold: what it held, less what the sinks took from
 the voxels they act on (a global mass fixer, as in atmospheric transport models). The
-scale stays within about 1e-3 of one.
+correction is typically 1e-3 of the mass per step, a few per cent in the first seconds after
+a puff, while the field is still sharp.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from scipy import sparse
 from scipy.ndimage import map_coordinates
 from scipy.special import ndtr
 
-from .flow import FlowField
+from .flow import FlowField, vent_cells
 
 DEFAULT_DIFFUSIVITY = 2e-3
 """Eddy diffusivity of room air away from jets, m2/s (indoor values span 1e-3 to 1e-2)."""
@@ -117,14 +118,14 @@ def _generator(flow: FlowField, diffusivity: float) -> sparse.csr_matrix:
     removal = np.full(n, flow.config.leakage_per_s)
     v = room.voxel_m3
     for vent in flow.config.vents:
-        intake, outlet = room.box_cells(vent.intake), room.box_cells(vent.outlet)
+        intake, outlet = vent_cells(room, vent)
         rate = vent.flow_m3_per_s / (len(intake) * v)
         removal[intake] += rate * vent.efficiency
         passed = rate * (1 - vent.efficiency) / len(outlet)
         add(np.repeat(outlet, len(intake)), np.tile(intake, len(outlet)),
             np.full(len(intake) * len(outlet), passed))
     for exhaust in flow.config.exhausts:
-        cells = room.box_cells(exhaust.box)
+        cells = exhaust.cells(room)
         removal[cells] += exhaust.flow_m3_per_s / (len(cells) * v)
     moved = sparse.csr_matrix((np.concatenate(rates), (np.concatenate(rows),
                                                        np.concatenate(cols))), shape=(n, n))
@@ -169,18 +170,19 @@ def _gather(flow: FlowField, dt_s: float,
     fresh = np.full(n, np.exp(-flow.config.leakage_per_s * dt_s))  # clean air mixes in
     keep = fresh.copy()
     fluid_cells = len(cells)
+    # A sink takes its flow's volume of air per step, at the concentration of the voxels it
+    # draws from (they hold at least that volume, see VoxelRoom.region).
     for exhaust in flow.config.exhausts:
-        out = room.box_cells(exhaust.box)
-        keep[out] *= np.exp(-exhaust.flow_m3_per_s / (len(out) * v) * dt_s)
+        out = exhaust.cells(room)
+        keep[out] *= 1 - exhaust.flow_m3_per_s * dt_s / (len(out) * v)
         fresh[cells] *= np.exp(-exhaust.flow_m3_per_s / (fluid_cells * v) * dt_s)
     gathered = sparse.csr_matrix((weights.ravel(), (np.repeat(cells, 27), src.ravel())),
                                  shape=(n, n))
     blown = sparse.csr_matrix((n, n))
     renewed = np.zeros(n)
     for vent in flow.config.vents:
-        intake, outlet = room.box_cells(vent.intake), room.box_cells(vent.outlet)
-        drawn = 1 - np.exp(-vent.flow_m3_per_s / (len(intake) * v) * dt_s)
-        keep[intake] *= 1 - drawn * vent.efficiency
+        intake, outlet = vent_cells(room, vent)
+        keep[intake] *= 1 - vent.flow_m3_per_s * dt_s / (len(intake) * v) * vent.efficiency
         # the outlet's air is replaced at its own rate by what the intake drew in
         renew = 1 - np.exp(-vent.flow_m3_per_s / (len(outlet) * v) * dt_s)
         renewed[outlet] = renew

@@ -1,0 +1,141 @@
+"""``aerosafe sim ...``: the simulated testbed on its own."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ..devices.catalog import PURIFIERS
+from ..errors import AerosafeError
+from ..protocol import load_testbed
+from ..protocol.plan import AcState, CoughSequence, PurifierState, SettleRule, Trial
+from ..protocol.testbed import Testbed
+from .common import reporting
+
+app = typer.Typer(help="The simulated testbed on its own.", no_args_is_help=True)
+
+DEFAULT_TESTBED = Path("protocols/testbeds/chamber-3x3.yaml")
+
+
+class ArgumentError(AerosafeError, ValueError):
+    """A command-line value that cannot be used."""
+
+
+def register(root: typer.Typer) -> None:
+    root.add_typer(app, name="sim")
+
+
+@app.command("trial")
+def trial(
+    cough_cell: str = typer.Option(..., help="Cell of the cougher: ROW,COL."),
+    orientation: str = typer.Option(..., help="Heading of the cough: N, E, S or W."),
+    out: Path = typer.Option(..., help="PM table to write (Parquet)."),
+    ac: str = typer.Option("off", help="off, or on:LEVEL (a fan level of the testbed's AC)."),
+    purifier: str = typer.Option("", help="ROW,COL:FAN to run the purifier there."),
+    purifier_model: str = typer.Option("core-200s", help=f"One of {', '.join(PURIFIERS)}."),
+    baseline: float = typer.Option(120.0, help="Seconds recorded before the cough."),
+    record: float = typer.Option(900.0, help="Seconds recorded from the cough."),
+    testbed: Path = typer.Option(DEFAULT_TESTBED, help="Testbed file."),
+    layout: str = typer.Option("base", help="Furniture layout of the testbed."),
+    resolution: float = typer.Option(0.1, help="Voxel size (m)."),
+    seed: int = typer.Option(0, help="Seed of the sensors' noise."),
+    plot: Path | None = typer.Option(None, help="Also draw the sensors' PM2.5 (PNG)."),
+) -> None:
+    """Simulate one trial and write its PM table: a row per sensor per second."""
+    with reporting():
+        bed = load_testbed(testbed)
+        conditions = _conditions(bed, cough_cell, orientation, ac, purifier, purifier_model,
+                                 baseline, record, layout)
+        if not 0.02 <= resolution <= 0.5:
+            raise ArgumentError(f"--resolution {resolution} m: use 0.02 to 0.5 m")
+        from ..sim.trial import room_mean, run_trial
+        from ..sim.world import World
+
+        frame = run_trial(World(bed, resolution_m=resolution, seed=seed), conditions)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        temporary = out.with_name(f".{out.name}.tmp")
+        frame.to_parquet(temporary, index=False)
+        temporary.replace(out)
+        mean = room_mean(frame)
+        print(f"wrote {out}: {frame['sensor'].nunique()} sensors x {mean.size} s; room-mean "
+              f"PM2.5 peak {mean.max():.1f} ug/m3 at t = {mean.idxmax():g} s, "
+              f"{mean.iloc[-1]:.1f} ug/m3 at the end")
+        if plot is not None:
+            from ..viz.figures import plot_trial
+
+            plot_trial(frame, plot, title=f"cough at {list(conditions.cough_cell)} "
+                       f"{conditions.orientation}, AC {conditions.ac.label()}, "
+                       f"purifier {conditions.purifier.label()}")
+            print(f"wrote {plot}")
+
+
+def _cell(text: str, what: str) -> tuple[int, int]:
+    try:
+        row, col = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ArgumentError(f"{what} {text!r}: write ROW,COL, e.g. 1,2") from None
+    return (row, col)
+
+
+def _conditions(bed: Testbed, cough_cell: str, orientation: str, ac: str, purifier: str,
+                model_name: str, baseline: float, record: float, layout: str) -> Trial:
+    from ..protocol.fields import read_orientation
+
+    if layout not in bed.layout_names:
+        raise ArgumentError(f"--layout {layout!r} is not one of {', '.join(bed.layout_names)}")
+    cell = _cell(cough_cell, "--cough-cell")
+    reason = bed.why_inaccessible(cell, layout)
+    if reason:
+        raise ArgumentError(f"--cough-cell: {reason}")
+    try:
+        heading = read_orientation(orientation)
+    except ValueError as exc:
+        raise ArgumentError(f"--orientation: {exc}") from None
+    for name, value in (("--baseline", baseline), ("--record", record)):
+        if not value > 0:
+            raise ArgumentError(f"{name} {value:g} s: a duration must be more than zero")
+    ac_state = _ac(bed, ac)
+    purifier_state = _purifier(bed, purifier, model_name, cell, layout)
+    return Trial(index=0, entry=0, repeat=0, cough_cell=cell, orientation=heading,
+                 ac=ac_state, purifier=purifier_state,
+                 cough=CoughSequence(1, 60.0, 0.95, 3.0), baseline_s=baseline,
+                 record_s=record, settle=SettleRule("none"), layout=layout)
+
+
+def _ac(bed: Testbed, text: str) -> AcState:
+    if text == "off":
+        return AcState(False)
+    power, _, fan = text.partition(":")
+    if power != "on" or not fan:
+        raise ArgumentError(f"--ac {text!r}: write off or on:LEVEL")
+    if bed.ac is None:
+        raise ArgumentError(f"--ac: testbed {bed.name!r} has no AC unit")
+    if fan not in bed.ac.fans:
+        raise ArgumentError(f"--ac: fan level {fan!r} is not one of {', '.join(bed.ac.fans)}")
+    return AcState(True, fan, bed.ac.default_location, bed.ac.fans[fan])
+
+
+def _purifier(bed: Testbed, text: str, model_name: str, cough: tuple[int, int],
+              layout: str) -> PurifierState:
+    if not text:
+        return PurifierState(False)
+    if model_name not in PURIFIERS:
+        raise ArgumentError(f"--purifier-model {model_name!r} is not one of "
+                            f"{', '.join(PURIFIERS)}")
+    model = PURIFIERS[model_name]
+    where, _, fan_text = text.partition(":")
+    cell = _cell(where, "--purifier")
+    reason = bed.why_inaccessible(cell, layout)
+    if reason:
+        raise ArgumentError(f"--purifier: {reason}")
+    if cell == cough:
+        raise ArgumentError(f"--purifier: the purifier and the cougher cannot share {list(cell)}")
+    try:
+        fan = int(fan_text) if fan_text else max(model.levels)
+    except ValueError:
+        raise ArgumentError(f"--purifier {text!r}: write ROW,COL:FAN, e.g. 0,0:3") from None
+    if fan not in model.cadr_m3_per_s:
+        raise ArgumentError(f"--purifier: fan level {fan} is not one the {model.name} has "
+                            f"({', '.join(map(str, model.levels))})")
+    return PurifierState(True, cell, False, fan, model.cadr_m3_per_s[fan])

@@ -1,0 +1,1 @@
+"""Figures (matplotlib) and Rerun recordings; both optional extras."""
