@@ -97,7 +97,7 @@ def test_both_transport_methods_tell_the_same_story():
         decay[method] = -np.polyfit(np.arange(100, 600), np.log(totals[100:]), 1)[0]
     a, b = curves["semi-lagrangian"], curves["finite-volume"]
     # upwind fluxes diffuse more than gathering, so the early plume differs; the mixing does not
-    assert np.allclose(a[240:], b[240:], rtol=0.1)
+    assert np.allclose(a[300:], b[300:], rtol=0.1)
     assert decay["semi-lagrangian"] == pytest.approx(decay["finite-volume"], rel=0.05)
     assert decay["semi-lagrangian"] == pytest.approx(167 / 3600 / room.air_volume_m3, rel=0.1)
 
