@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import cg
+from threadpoolctl import threadpool_limits
 
 from .room import Box, VoxelRoom
 
@@ -46,9 +47,10 @@ SINK_STEP_S = 1.5
 
 
 def vent_cells(room: VoxelRoom, vent: Vent) -> tuple[np.ndarray, np.ndarray]:
-    """The air voxels a vent draws from and blows into."""
-    volume = vent.flow_m3_per_s * SINK_STEP_S
-    return room.region(vent.intake, volume), room.region(vent.outlet, volume / 4)
+    """The air voxels a vent draws from and blows into. A filtering vent's intake holds at
+    least ``SINK_STEP_S`` of its flow; one that filters nothing only moves air."""
+    volume = vent.flow_m3_per_s * SINK_STEP_S if vent.efficiency > 0 else 0.0
+    return room.region(vent.intake, volume), room.box_cells(vent.outlet)
 
 
 @dataclass(frozen=True)
@@ -208,7 +210,9 @@ def _solve_pressure(room: VoxelRoom, rhs: np.ndarray) -> np.ndarray:
     diag = matrix.diagonal()
     precondition = sparse.diags(1.0 / np.where(diag > 0, diag, 1.0))
     scale = max(np.abs(b).max(), 1e-30)
-    solution, info = cg(matrix, b / scale, rtol=1e-10, maxiter=20 * len(cells), M=precondition)
+    with threadpool_limits(1):  # BLAS threads only slow vector operations of this size
+        solution, info = cg(matrix, b / scale, rtol=1e-10, maxiter=20 * len(cells),
+                            M=precondition)
     if info != 0:
         raise RuntimeError(f"pressure projection did not converge (cg info {info})")
     phi = np.zeros(room.n)

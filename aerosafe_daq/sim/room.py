@@ -57,8 +57,10 @@ class VoxelRoom:
     def box_slices(self, box: Box) -> tuple[slice, slice, slice]:
         """Voxels whose centres lie inside the box (at least one along each axis)."""
         lo, hi = np.asarray(box[0], float), np.asarray(box[1], float)
-        start = np.clip(np.ceil(lo / self.h - 0.5), 0, np.array(self.shape) - 1).astype(int)
-        stop = np.clip(np.floor(hi / self.h - 0.5), 0, np.array(self.shape) - 1).astype(int)
+        # a centre on the box's face counts as inside (1e-9: rounding must not decide it)
+        start = np.clip(np.ceil(lo / self.h - 0.5 - 1e-9), 0, np.array(self.shape) - 1)
+        stop = np.clip(np.floor(hi / self.h - 0.5 + 1e-9), 0, np.array(self.shape) - 1)
+        start, stop = start.astype(int), stop.astype(int)
         stop = np.maximum(stop, start)
         return tuple(slice(a, b + 1) for a, b in zip(start, stop, strict=True))
 

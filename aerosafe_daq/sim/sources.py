@@ -23,6 +23,7 @@ PURIFIER_HEIGHT_M = 0.36      # Core 200S: about 0.2 m across, 0.36 m tall
 PURIFIER_OUTLET_M2 = 0.03
 
 MOUTH_AREA_M2 = 3.8e-4        # the paper's emulator: 3.8 cm2
+MOUTH_AHEAD_M = 0.15          # the mannequin's face, forward of the rover's centre
 COUGH_SPREAD_DEG = 12.0       # half of the ~24 degree jet spread
 REFERENCE_COUGH = (0.002, 7.0, 2.0)  # 2 L at 7 m/s reaches about 2 m (REFERENCE section 7)
 
@@ -52,7 +53,9 @@ def ac_vent(testbed: Testbed, fan: str, location: str | None = None) -> Vent:
 def purifier_vent(testbed: Testbed, cell: tuple[int, int], cadr_m3_per_s: float) -> Vent:
     x, y = testbed.cell_center_m(cell)
     top = PURIFIER_HEIGHT_M
-    intake = _box(np.array([x, y, 0.15]), np.array([0.2, 0.2, 0.12]), testbed)
+    # it draws from all round its base: a ring about 0.3 m out, up to 0.3 m high, which
+    # holds more than a second of its flow even on a coarse grid
+    intake = _box(np.array([x, y, 0.16]), np.array([0.3, 0.3, 0.14]), testbed)
     outlet = _box(np.array([x, y, top + 0.06]), np.array([0.12, 0.12, 0.06]), testbed)
     return Vent(name=f"purifier:{cell[0]},{cell[1]}",
                 flow_m3_per_s=cadr_m3_per_s / PURIFIER_EFFICIENCY, intake=intake,
@@ -88,6 +91,13 @@ class Puff:
         return reach0 * (momentum / (v0 * u0)) ** 0.25
 
 
+def mouth_position(testbed: Testbed, cell: tuple[int, int], heading: str,
+                   height_m: float) -> np.ndarray:
+    """The cougher's mouth: above its cell, ``MOUTH_AHEAD_M`` forward of the centre."""
+    x, y = testbed.cell_center_m(cell)
+    return np.array([x, y, height_m]) + MOUTH_AHEAD_M * np.asarray(DIRECTIONS[heading])
+
+
 def puff_distribution(room: VoxelRoom, mouth_m: np.ndarray, heading: str,
                       puff: Puff) -> np.ndarray:
     """Where the puff's aerosol is when its momentum is spent: a cone along ``heading``
@@ -100,7 +110,7 @@ def puff_distribution(room: VoxelRoom, mouth_m: np.ndarray, heading: str,
     radial = np.linalg.norm(rel - along[:, None] * d, axis=1)
     reach = puff.reach_m
     width = 0.05 + np.tan(np.radians(COUGH_SPREAD_DEG)) * np.clip(along, 0, None)
-    inside = (along >= -0.05) & (along <= reach)
+    inside = (along >= -0.3 * room.h.min()) & (along <= reach)
     weight = np.where(inside, np.exp(-0.5 * (radial / width) ** 2) / width**2, 0.0)
     weight[~room.fluid.ravel()] = 0.0
     if weight.sum() <= 0:  # mouth against a wall or furniture: it all stays at the mouth

@@ -2,10 +2,11 @@
 
 Counting noise is Poisson over an effective ``SAMPLE_CM3`` of air per reading (the sensor
 averages internally), which gives its scatter of a few tenths of ug/m3 at room background,
-plus a ``PRECISION`` share of the reading, which dominates at high concentration. Each unit also has its own calibration gain (the
-datasheet's accuracy: +-10 ug/m3 below 100 ug/m3, +-10 % above, so a unit-to-unit spread
-of a few per cent). Noise is drawn per size bin, then the bins are summed, so the ten
-outputs stay consistent with each other (PM1.0 <= PM2.5 <= ... and NC0.5 <= ... <= NC10).
+plus a ``PRECISION`` share of the reading, which dominates at high concentration. Each unit
+also has its own calibration gain (the datasheet's accuracy: +-10 ug/m3 below 100 ug/m3,
++-10 % above, so a unit-to-unit spread of a few per cent). Noise is drawn per size bin,
+then the bins are summed, so the ten outputs stay consistent with each other
+(PM1.0 <= PM2.5 <= ... and NC0.5 <= ... <= NC10).
 Readings are rounded to the float output's reported steps.
 """
 
@@ -23,26 +24,32 @@ NUMBER_STEP_PER_CM3 = 0.01
 SIZE_STEP_UM = 0.001
 
 
-class Sps30Model:
-    """One simulated sensor unit, with its own gain and its own noise stream."""
+class Sps30Bank:
+    """The simulated sensor units of a testbed, each with its own gain; one noise stream."""
 
-    def __init__(self, serial: str, rng: np.random.Generator):
-        self.serial = serial
+    def __init__(self, serials: list[str], rng: np.random.Generator):
+        self.serials = list(serials)
         self.rng = rng
-        self.gain = float(1 + GAIN_SPREAD * np.clip(rng.standard_normal(), -3, 3))
+        spread = np.clip(rng.standard_normal(len(self.serials)), -3, 3)
+        self.gains = 1 + GAIN_SPREAD * spread
 
     def measure(self, numbers_per_cm3: np.ndarray, mass_ug_m3: np.ndarray,
-                diameter_sum: np.ndarray) -> dict[str, float]:
-        """One reading of the per-bin truth (arrays of shape ``(N_BINS,)``)."""
+                diameter_sum: np.ndarray, units: np.ndarray | None = None) -> list[dict]:
+        """One reading of each unit (rows of the ``(units, N_BINS)`` truth arrays)."""
+        units = np.arange(len(self.serials)) if units is None else np.asarray(units)
         n = np.maximum(np.asarray(numbers_per_cm3, float), 0.0)
         counted = self.rng.poisson(n * SAMPLE_CM3) / SAMPLE_CM3
-        scale = np.divide(counted, n, out=np.zeros_like(n), where=n > 0) * self.gain
-        scale *= 1 + PRECISION * np.clip(self.rng.standard_normal(), -3, 3)
+        scale = np.divide(counted, n, out=np.zeros_like(n), where=n > 0)
+        precision = 1 + PRECISION * np.clip(self.rng.standard_normal(len(units)), -3, 3)
+        scale *= (self.gains[units] * precision)[:, None]
         fields = sps30_fields(n * scale, np.asarray(mass_ug_m3) * scale,
                               np.asarray(diameter_sum) * scale)
-        out = {}
-        for name, value in fields.items():
-            step = (MASS_STEP_UG_M3 if name.startswith("pm") else
-                    NUMBER_STEP_PER_CM3 if name.startswith("nc") else SIZE_STEP_UM)
-            out[name] = round(float(value) / step) * step
-        return out
+        rounded = {name: np.round(value / _step(name)) * _step(name)
+                   for name, value in fields.items()}
+        return [{name: float(rounded[name][i]) for name in rounded} for i in range(len(units))]
+
+
+def _step(name: str) -> float:
+    if name.startswith("pm"):
+        return MASS_STEP_UG_M3
+    return NUMBER_STEP_PER_CM3 if name.startswith("nc") else SIZE_STEP_UM

@@ -41,6 +41,7 @@ DEFAULT_DIFFUSIVITY = 2e-3
 """Eddy diffusivity of room air away from jets, m2/s (indoor values span 1e-3 to 1e-2)."""
 
 DROP_BELOW = 1e-6
+FLUSH_BELOW = 1e-30
 METHODS = ("semi-lagrangian", "finite-volume")
 
 
@@ -56,11 +57,16 @@ class Transport:
     def step(self, m: np.ndarray) -> np.ndarray:
         """Advance voxel contents ``m`` (shape ``(n,)`` or ``(n, k)``) by one step."""
         new = self.matrix @ m
-        if self.keep is None:
-            return new
-        held = self.keep @ m
-        now = new.sum(axis=0)
-        return new * np.divide(held, now, out=np.ones_like(now), where=now > 0)
+        if self.keep is not None:
+            # not `keep @ m`: a BLAS dot of this size starts threads, and threads that wait
+            # on a busy second core cost more than the dot product itself
+            held = np.einsum("i,i...->...", self.keep, m)
+            now = new.sum(axis=0)
+            new *= np.divide(held, now, out=np.ones_like(now), where=now > 0)
+        # Far tails decay towards subnormal floats, which are a hundred times slower to
+        # multiply; what is that small is nothing a sensor could see.
+        new[new < FLUSH_BELOW] = 0.0
+        return new
 
 
 def step_for(resolution_m: float) -> float:
@@ -75,9 +81,15 @@ def build_transport(flow: FlowField, dt_s: float, diffusivity: float = DEFAULT_D
         raise ValueError(f"unknown transport method {method!r} (one of {', '.join(METHODS)})")
     if method == "finite-volume":
         explicit, k = _explicit_step(flow, dt_s, diffusivity)
-        return Transport(_power(explicit, k), dt_s, method, diffusivity)
+        return Transport(_sorted(_power(explicit, k)), dt_s, method, diffusivity)
     matrix, keep = _gather(flow, dt_s, diffusivity)
-    return Transport(matrix, dt_s, method, diffusivity, keep)
+    return Transport(_sorted(matrix), dt_s, method, diffusivity, keep)
+
+
+def _sorted(matrix: sparse.csr_matrix) -> sparse.csr_matrix:
+    matrix.sum_duplicates()
+    matrix.sort_indices()
+    return matrix
 
 
 def _explicit_step(flow: FlowField, dt_s: float,

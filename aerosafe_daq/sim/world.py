@@ -27,8 +27,15 @@ from ..protocol.testbed import BASE_LAYOUT, Testbed
 from .aerosol import BACKGROUND, FOG, N_BINS, Aerosol
 from .flow import AirConfig, solve_flow
 from .room import VoxelRoom
-from .sources import Puff, ac_vent, exhaust_of, puff_distribution, purifier_vent
-from .sps30 import Sps30Model
+from .sources import (
+    Puff,
+    ac_vent,
+    exhaust_of,
+    mouth_position,
+    puff_distribution,
+    purifier_vent,
+)
+from .sps30 import Sps30Bank
 from .transport import DEFAULT_DIFFUSIVITY, Transport, build_transport, step_for
 
 COUGH_FLOW_M3_PER_S = 2.6e-3   # the emulator's compressor valve: 2.6 L/s
@@ -81,9 +88,9 @@ class World:
         self.events: list[tuple[float, str, str]] = []
         self._t = self.clock.now_s
         self._fingerprint = sha256(self.testbed.model_dump_json().encode()).hexdigest()
-        rng = np.random.default_rng(self.seed)
-        self.sensors = {s.id: Sps30Model(f"SIM{self.seed:04d}{i:04d}", rng)
-                        for i, s in enumerate(self.testbed.sensors)}
+        self.sensor_ids = [s.id for s in self.testbed.sensors]
+        serials = [f"SIM{self.seed:04d}{i:04d}" for i in range(len(self.sensor_ids))]
+        self.sensors = Sps30Bank(serials, np.random.default_rng(self.seed))
         self._configure()
 
     # ---- configuration ---------------------------------------------------------------------
@@ -148,7 +155,8 @@ class World:
 
     def set_layout(self, layout: str) -> None:
         if layout not in self.testbed.layout_names:
-            raise SimError(f"layout {layout!r} is not one of {', '.join(self.testbed.layout_names)}")
+            known = ", ".join(self.testbed.layout_names)
+            raise SimError(f"layout {layout!r} is not one of {known}")
         self.sync()
         self.layout = layout
         self._event("layout", layout)
@@ -199,8 +207,7 @@ class World:
         if "cougher" not in self.agents:
             raise SimError("no cougher on the testbed (testbed agents.cougher)")
         cell, heading = self.agents["cougher"]
-        x, y = self.testbed.cell_center_m(cell)
-        mouth = np.array([x, y, self.mouth_height_m])
+        mouth = mouth_position(self.testbed, cell, heading, self.mouth_height_m)
         column = puff_distribution(self.room, mouth, heading, puff)
         self.tracers = (column[:, None] if self.tracers.size == 0
                         else np.column_stack([self.tracers, column]))
@@ -233,7 +240,7 @@ class World:
         self.sync()
         unit = BACKGROUND.numbers_for_mass(1.0)  # particles in 1 ug of background aerosol
         per_m3 = unit * self.background_pm2_5 / float(unit[:3] @ BACKGROUND.particle_mass_ug[:3])
-        count = len(self.sensors)
+        count = len(self.sensor_ids)
         numbers = np.tile(per_m3 * 1e-6, (count, 1))
         mass = np.tile(per_m3 * BACKGROUND.particle_mass_ug, (count, 1))
         diameters = numbers * BACKGROUND.particle_diameter_um
@@ -249,9 +256,17 @@ class World:
 
     def read_sensors(self) -> dict[str, dict[str, float]]:
         """One SPS30 reading from every sensor, now."""
+        readings = self.sensors.measure(*self.bins_at_sensors())
+        return dict(zip(self.sensor_ids, readings, strict=True))
+
+    def read_sensor(self, sensor_id: str) -> dict[str, float]:
+        """One SPS30 reading from one sensor, now."""
+        if sensor_id not in self.sensor_ids:
+            raise SimError(f"no sensor {sensor_id!r} on testbed {self.testbed.name!r}")
+        i = self.sensor_ids.index(sensor_id)
         numbers, mass, diameters = self.bins_at_sensors()
-        return {sid: model.measure(numbers[i], mass[i], diameters[i])
-                for i, (sid, model) in enumerate(self.sensors.items())}
+        return self.sensors.measure(numbers[i:i + 1], mass[i:i + 1], diameters[i:i + 1],
+                                    units=[i])[0]
 
     def airborne_mass_ug(self) -> np.ndarray:
         """Aerosol from the puffs still in the air, per bin (background left out)."""

@@ -10,7 +10,7 @@ from aerosafe_daq.sim.aerosol import FIELDS, FOG, N_BINS, SALT, sps30_fields
 from aerosafe_daq.sim.flow import AirConfig, solve_flow
 from aerosafe_daq.sim.room import VoxelRoom
 from aerosafe_daq.sim.sources import Puff, ac_vent, purifier_vent
-from aerosafe_daq.sim.sps30 import Sps30Model
+from aerosafe_daq.sim.sps30 import Sps30Bank
 from aerosafe_daq.sim.transport import build_transport
 from aerosafe_daq.sim.world import World
 from tests.conftest import PROTOCOLS
@@ -124,23 +124,29 @@ def test_fog_evaporates_fast_then_slowly_and_salt_does_not():
     assert np.all(np.diff(salt) < 0)  # the bigger the particle, the faster it deposits
 
 
+def truth(mass_ug_m3: float, units: int = 1):
+    numbers = np.tile(FOG.numbers_for_mass(mass_ug_m3) * 1e-6, (units, 1))
+    return numbers, numbers * 1e6 * FOG.particle_mass_ug, numbers * FOG.particle_diameter_um
+
+
 def test_sps30_noise_is_a_few_tenths_at_background_and_percent_at_high_levels():
-    rng = np.random.default_rng(3)
-    sensor = Sps30Model("X", rng)
-    def readings(mass_pm):
-        numbers = FOG.numbers_for_mass(mass_pm) * 1e-6
-        return np.array([sensor.measure(numbers, numbers * 1e6 * FOG.particle_mass_ug,
-                                        numbers * FOG.particle_diameter_um)["pm2_5"]
-                         for _ in range(400)])
+    bank = Sps30Bank(["X"], np.random.default_rng(3))
+    def readings(mass):
+        return np.array([bank.measure(*truth(mass))[0]["pm2_5"] for _ in range(400)])
     low, high = readings(3.0), readings(1000.0)
     assert 0.05 < low.std() < 1.0
     assert 0.005 < high.std() / high.mean() < 0.05
     for _ in range(50):
-        r = sensor.measure(*(x for x in [FOG.numbers_for_mass(50) * 1e-6] * 1),
-                           FOG.numbers_for_mass(50) * FOG.particle_mass_ug,
-                           FOG.numbers_for_mass(50) * 1e-6 * FOG.particle_diameter_um)
+        r = bank.measure(*truth(50.0))[0]
         assert r["pm1_0"] <= r["pm2_5"] <= r["pm4_0"] <= r["pm10"]
         assert r["nc0_5"] <= r["nc1_0"] <= r["nc2_5"] <= r["nc4_0"] <= r["nc10"]
+
+
+def test_each_sensor_unit_has_its_own_calibration():
+    bank = Sps30Bank([f"U{i}" for i in range(9)], np.random.default_rng(0))
+    means = np.mean([[r["pm2_5"] for r in bank.measure(*truth(500.0, units=9))]
+                     for _ in range(50)], axis=0)
+    assert 0.005 < means.std() / means.mean() < 0.1  # a few per cent, the datasheet's spread
 
 
 def test_the_same_seed_gives_the_same_readings():
