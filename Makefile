@@ -1,5 +1,6 @@
 # The two commands of the README, and what stands behind them.
 #   make demo    set up .venv and run the main job on the simulated testbed
+#   make bench   the performance scripts in benchmarks/ (JSON each)
 #   make test    set up .venv with the test tools and run the fast test suite (what CI runs)
 #   make test-all  also the slow end-to-end checks
 
@@ -17,17 +18,19 @@ $(BIN)/python:
 	$(PIP) install --quiet --upgrade pip
 
 # One stamp per set of extras, redone when pyproject.toml changes.
-$(VENV)/.stamp-core: pyproject.toml | $(BIN)/python
-	$(PIP) install --quiet -e .
+$(VENV)/.stamp-demo: pyproject.toml | $(BIN)/python
+	$(PIP) install --quiet -e '.[plot]'
 	touch $@
 
 $(VENV)/.stamp-dev: pyproject.toml | $(BIN)/python
-	$(PIP) install --quiet -e '.[dev]'
+	$(PIP) install --quiet -e '.[dev,plot]'
 	touch $@
 
-demo: $(VENV)/.stamp-core
+demo: $(VENV)/.stamp-demo
 	$(BIN)/aerosafe validate protocols/*.yaml
 	$(BIN)/aerosafe plan protocols/quickstart.yaml
+	$(BIN)/aerosafe sim trial --cough-cell 1,1 --orientation N --ac on:low --purifier 0,1:3 \
+		--out datasets/demo-trial.parquet --plot datasets/demo-trial.png
 
 test: $(VENV)/.stamp-dev
 	$(BIN)/python -m pytest -m "not slow and not hardware" -q
