@@ -23,7 +23,7 @@ $(VENV)/.stamp-demo: pyproject.toml | $(BIN)/python
 	touch $@
 
 $(VENV)/.stamp-dev: pyproject.toml | $(BIN)/python
-	$(PIP) install --quiet -e '.[dev,plot]'
+	$(PIP) install --quiet -e '.[dev,plot,hw]'
 	touch $@
 
 demo: $(VENV)/.stamp-demo

@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from .. import __version__
+from . import devices as devices_commands
 from . import plan as plan_commands
 from . import sim as sim_commands
 from .common import state
@@ -35,6 +36,7 @@ def root(
 
 plan_commands.register(app)
 sim_commands.register(app)
+devices_commands.register(app)
 
 
 def main() -> None:

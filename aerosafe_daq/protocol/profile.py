@@ -46,18 +46,23 @@ class Sps30I2c(SensorSettings):
     address: Annotated[int, Field(ge=0, le=127)] = 0x69
 
 
-class SimRelay(Model):
+class RelaySettings(Model):
+    max_on: PositiveDuration = "30 s"
+    """Watchdog: the relay is switched off after this long on, whatever the caller does."""
+
+
+class SimRelay(RelaySettings):
     driver: Literal["sim"]
 
 
-class LcusRelay(Model):
+class LcusRelay(RelaySettings):
     driver: Literal["relay-lcus"]
     port: str
     channel: Annotated[int, Field(ge=1, le=8)] = 1
     baudrate: PositiveInt = 9600
 
 
-class GpioRelay(Model):
+class GpioRelay(RelaySettings):
     driver: Literal["relay-gpio"]
     pin: int | str
     """BCM number (17) or a gpiozero pin name ("GPIO17", "BOARD11")."""

@@ -19,9 +19,9 @@ from .aerosol import sps30_fields
 SAMPLE_CM3 = 30.0
 GAIN_SPREAD = 0.03
 PRECISION = 0.015
-MASS_STEP_UG_M3 = 0.1
-NUMBER_STEP_PER_CM3 = 0.01
-SIZE_STEP_UM = 0.001
+MASS_DECIMALS = 1      # ug/m3
+NUMBER_DECIMALS = 2    # #/cm3
+SIZE_DECIMALS = 3      # um
 
 
 class Sps30Bank:
@@ -44,12 +44,11 @@ class Sps30Bank:
         scale *= (self.gains[units] * precision)[:, None]
         fields = sps30_fields(n * scale, np.asarray(mass_ug_m3) * scale,
                               np.asarray(diameter_sum) * scale)
-        rounded = {name: np.round(value / _step(name)) * _step(name)
-                   for name, value in fields.items()}
+        rounded = {name: np.round(value, _decimals(name)) for name, value in fields.items()}
         return [{name: float(rounded[name][i]) for name in rounded} for i in range(len(units))]
 
 
-def _step(name: str) -> float:
+def _decimals(name: str) -> int:
     if name.startswith("pm"):
-        return MASS_STEP_UG_M3
-    return NUMBER_STEP_PER_CM3 if name.startswith("nc") else SIZE_STEP_UM
+        return MASS_DECIMALS
+    return NUMBER_DECIMALS if name.startswith("nc") else SIZE_DECIMALS

@@ -80,6 +80,10 @@ class World:
         self.agents: dict[str, tuple[tuple[int, int], str]] = {
             name: (agent.home, agent.heading) for name, agent in self.testbed.agents.items()}
         self.relays = {"fog": False, "compressor": False}
+        self.relay_max_on_s: dict[str, float] = {}
+        """Watchdog limits set by the sim relays: a relay on longer is switched off."""
+        self._relay_deadline: dict[str, float] = {}
+        self.audio_listeners: list = []
         self._fog_since: float | None = None
         self._valve_since: float | None = None
         self._fog_charge_ug = 0.0
@@ -184,11 +188,17 @@ class World:
         if name not in self.relays:
             raise SimError(f"no relay {name!r} (fog, compressor)")
         self.sync()
-        now = self.clock.now_s
+        self._switch(name, on, self.clock.now_s)
+
+    def _switch(self, name: str, on: bool, now: float) -> None:
         if self.relays[name] == on:
             return
         self.relays[name] = on
         self._event(name, "on" if on else "off")
+        if on and name in self.relay_max_on_s:
+            self._relay_deadline[name] = now + self.relay_max_on_s[name]
+        else:
+            self._relay_deadline.pop(name, None)
         if name == "fog":
             if on:
                 self._fog_since = now
@@ -217,8 +227,14 @@ class World:
 
     # ---- time ------------------------------------------------------------------------------
     def sync(self) -> None:
-        """Step the physics up to the clock's time."""
+        """Step the physics up to the clock's time (relay watchdogs and microphones too)."""
         target = self.clock.now_s
+        for name, deadline in list(self._relay_deadline.items()):
+            if deadline <= target:
+                self._event(f"{name}.watchdog", f"on longer than {self.relay_max_on_s[name]:g} s")
+                self._switch(name, False, deadline)
+        for listener in self.audio_listeners:
+            listener(target)
         while self._t + self.dt_s <= target + 1e-9:
             if self.tracers.size:
                 self.tracers = self.transport.step(self.tracers)

@@ -1,0 +1,131 @@
+"""Drivers by name: the ``driver:`` of a profile entry picks the class that opens the device.
+
+Built-in drivers are imported only when a profile uses them, so a Raspberry Pi without the
+``hw`` extra can still run the simulated testbed. Other packages add drivers through the
+entry-point group ``aerosafe_daq.drivers``: each entry point is a callable that receives
+:func:`register` and calls it for its drivers.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from typing import Any
+
+from ..clock import Clock, RealClock
+from .base import Device, DeviceError, Operator
+
+ENTRY_POINT_GROUP = "aerosafe_daq.drivers"
+
+BUILTIN: dict[tuple[str, str], str] = {
+    ("sensor", "sim"): "aerosafe_daq.devices.sim:SimParticleSensor",
+    ("sensor", "sps30-uart"): "aerosafe_daq.devices.sps30:Sps30Uart",
+    ("sensor", "sps30-i2c"): "aerosafe_daq.devices.sps30:Sps30I2c",
+    ("relay", "sim"): "aerosafe_daq.devices.sim:SimRelay",
+    ("relay", "relay-lcus"): "aerosafe_daq.devices.relay:LcusRelay",
+    ("relay", "relay-gpio"): "aerosafe_daq.devices.relay:GpioRelay",
+    ("rover", "sim"): "aerosafe_daq.devices.sim:SimRover",
+    ("rover", "rover-agent"): "aerosafe_daq.devices.rover:AgentRover",
+    ("purifier", "sim"): "aerosafe_daq.devices.sim:SimPurifier",
+    ("purifier", "vesync"): "aerosafe_daq.devices.vesync:VesyncPurifier",
+    ("ac", "sim"): "aerosafe_daq.devices.sim:SimAc",
+    ("ac", "manual"): "aerosafe_daq.devices.ac:ManualAc",
+    ("ac", "relay-lcus"): "aerosafe_daq.devices.ac:RelayAc",
+    ("ac", "relay-gpio"): "aerosafe_daq.devices.ac:RelayAc",
+    ("microphone", "sim"): "aerosafe_daq.devices.sim:SimMicrophone",
+    ("microphone", "sounddevice"): "aerosafe_daq.devices.microphone:SoundDeviceMicrophone",
+}
+
+Factory = Callable[[str, Any, "DeviceContext"], Device]
+_REGISTERED: dict[tuple[str, str], Factory | str] = dict(BUILTIN)
+_PLUGINS_LOADED = False
+
+
+@dataclass
+class DeviceContext:
+    """What a driver may need besides its own settings."""
+
+    clock: Clock = field(default_factory=RealClock)
+    world: Any = None
+    """The simulated testbed (``sim.World``) for ``sim`` drivers."""
+    operator: Operator | None = None
+    environ: Mapping[str, str] = field(default_factory=lambda: dict(os.environ))
+    """Where credentials are looked up (environment variables by default)."""
+
+
+def kind_of(role: str) -> str:
+    """``sensors.pm-11`` -> ``sensor``, ``cougher.fog`` -> ``relay``, ..."""
+    if role.startswith("sensors."):
+        return "sensor"
+    if role in ("cougher.fog", "cougher.compressor"):
+        return "relay"
+    if role.endswith(".rover"):
+        return "rover"
+    if role == "purifier.fan":
+        return "purifier"
+    if role in ("ac", "microphone"):
+        return role
+    raise DeviceError(f"unknown device role {role!r}")
+
+
+def register(kind: str, driver: str, factory: Factory | str) -> None:
+    """Make ``driver`` usable for devices of ``kind`` (a class or ``"module:attr"``)."""
+    _REGISTERED[(kind, driver)] = factory
+
+
+def drivers(kind: str | None = None) -> list[str]:
+    _load_plugins()
+    return sorted({d for k, d in _REGISTERED if kind is None or k == kind})
+
+
+def open_device(role: str, settings: Any, context: DeviceContext) -> Device:
+    """Build the device of ``role`` from its profile settings (not yet connected)."""
+    _load_plugins()
+    kind = kind_of(role)
+    factory = _REGISTERED.get((kind, settings.driver))
+    if factory is None:
+        known = ", ".join(drivers(kind))
+        raise DeviceError(f"no {kind} driver {settings.driver!r} (known: {known})", role=role)
+    if isinstance(factory, str):
+        module, _, attr = factory.partition(":")
+        try:
+            factory = getattr(importlib.import_module(module), attr)
+        except ImportError as exc:
+            raise DeviceError(f"driver {settings.driver!r} needs {exc.name}: install the "
+                              "hardware extra, pip install 'aerosafe-daq[hw]'",
+                              role=role) from None
+    return factory(role, settings, context)
+
+
+def _load_plugins() -> None:
+    global _PLUGINS_LOADED
+    if _PLUGINS_LOADED:
+        return
+    _PLUGINS_LOADED = True
+    for entry in entry_points(group=ENTRY_POINT_GROUP):
+        entry.load()(register)
+
+
+def profile_roles(profile: Any, sensor_ids: list[str] | None = None) -> list[tuple[str, Any]]:
+    """Every (role, settings) a device profile names, ``sensors."*"`` expanded over
+    ``sensor_ids`` (the testbed's) when given."""
+    roles: list[tuple[str, Any]] = []
+    named = {k: v for k, v in profile.sensors.items() if k != "*"}
+    for sensor_id in sensor_ids or []:
+        entry = profile.entry(f"sensors.{sensor_id}")
+        if entry is not None and sensor_id not in named:
+            named[sensor_id] = entry
+    roles += [(f"sensors.{k}", v) for k, v in named.items()]
+    for group, names in (("cougher", ("rover", "fog", "compressor")), ("purifier", ("rover", "fan"))):
+        for name in names:
+            entry = profile.entry(f"{group}.{name}")
+            if entry is not None:
+                roles.append((f"{group}.{name}", entry))
+    for role in ("ac", "microphone"):
+        entry = profile.entry(role)
+        if entry is not None:
+            roles.append((role, entry))
+    return roles
