@@ -12,8 +12,8 @@ from rich.table import Table
 
 from ..clock import RealClock
 from ..devices.base import DeviceInfo, DeviceTimeoutError
-from ..errors import AerosafeError
 from ..devices.registry import DeviceContext, kind_of, open_device, profile_roles
+from ..errors import AerosafeError
 from ..protocol import load_profile, load_testbed
 from .common import console, reporting
 

@@ -119,7 +119,8 @@ def profile_roles(profile: Any, sensor_ids: list[str] | None = None) -> list[tup
         if entry is not None and sensor_id not in named:
             named[sensor_id] = entry
     roles += [(f"sensors.{k}", v) for k, v in named.items()]
-    for group, names in (("cougher", ("rover", "fog", "compressor")), ("purifier", ("rover", "fan"))):
+    groups = (("cougher", ("rover", "fog", "compressor")), ("purifier", ("rover", "fan")))
+    for group, names in groups:
         for name in names:
             entry = profile.entry(f"{group}.{name}")
             if entry is not None:
