@@ -23,7 +23,8 @@ class Clock(Protocol):
 
 
 class RealClock:
-    """The host's clocks."""
+    """The host's clocks. Also drives the simulated testbed in real time, when a lab mixes
+    real devices with simulated ones (``now_s``, ``advance``)."""
 
     def monotonic_ns(self) -> int:
         return time.monotonic_ns()
@@ -31,9 +32,16 @@ class RealClock:
     def time_ns(self) -> int:
         return time.time_ns()
 
+    @property
+    def now_s(self) -> float:
+        return time.monotonic_ns() / 1e9
+
     def sleep(self, seconds: float) -> None:
         if seconds > 0:
             time.sleep(seconds)
+
+    def advance(self, seconds: float) -> None:
+        self.sleep(seconds)
 
 
 class SimClock:

@@ -277,6 +277,14 @@ class Expander:
                 merged[name], where[name] = builtin, None
         cough = CoughSequence(merged["count"], merged["interval"], merged["duration"],
                               merged["fog"])
+        for name, role, value in (("fog", "fog", cough.fog_s),
+                                  ("duration", "compressor", cough.duration_s)):
+            relay = self.profile.entry(f"cougher.{role}")
+            limit = getattr(relay, "max_on", None)
+            if limit is not None and value > limit:
+                self._problem(where[name] or own_loc, f"cough {name} {value:g} s is longer than "
+                              f"the {role} relay may stay on (its max_on is {limit:g} s in the "
+                              "device profile)", entry_loc)
         if cough.count > 1 and cough.interval_s < cough.fog_s + cough.duration_s:
             self._problem(where["interval"] or own_loc, f"cough interval {cough.interval_s:g} s "
                           f"is shorter than fog + duration ({cough.fog_s + cough.duration_s:g} s)",

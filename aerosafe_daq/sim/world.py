@@ -20,7 +20,7 @@ from hashlib import sha256
 
 import numpy as np
 
-from ..clock import SimClock
+from ..clock import RealClock, SimClock
 from ..errors import AerosafeError
 from ..protocol.plan import AcState, PurifierState
 from ..protocol.testbed import BASE_LAYOUT, Testbed
@@ -62,7 +62,8 @@ class Release:
 class World:
     testbed: Testbed
     resolution_m: float = 0.1
-    clock: SimClock = field(default_factory=SimClock)
+    clock: SimClock | RealClock = field(default_factory=SimClock)
+    """Virtual time by default; a RealClock runs the twin in real time beside real devices."""
     aerosol: Aerosol = FOG
     background_pm2_5: float = 3.0
     """Ambient PM2.5 (ug/m3), constant: the building's air."""

@@ -345,3 +345,16 @@ def test_protocol_error_is_our_error_and_a_value_error(lab):
     except ProtocolError as exc:
         assert isinstance(exc, AerosafeError) and isinstance(exc, ValueError)
         assert str(exc) == f"{path}:1:1: the file is empty"
+
+
+def test_cough_longer_than_the_relay_watchdog_allows(lab):
+    path = protocol(lab, """
+    trials:
+      - trial:
+          cough_cell: [1, 1]
+          orientation: N
+          cough: {fog: 45 s}
+    """)
+    problems = problems_of(load_protocol, path)
+    assert_problem(problems, path, line_of(path, "fog: 45 s"),
+                   "cough fog 45 s is longer than the fog relay may stay on (its max_on is 30 s")
