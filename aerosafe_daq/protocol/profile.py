@@ -117,6 +117,8 @@ class VesyncPurifier(PurifierSettings):
     """A file of two lines, e-mail then password, readable by the operator only."""
     country_code: str = "US"
     timeout: PositiveDuration = "10 s"
+    base_url: Annotated[str, Field(pattern=r"^https?://")] | None = None
+    """VeSync API root of a local emulator (``http://127.0.0.1:PORT``); the cloud if unset."""
 
     @model_validator(mode="before")
     @classmethod
