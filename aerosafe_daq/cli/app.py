@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from .. import __version__
+from . import agent as agent_commands
 from . import devices as devices_commands
 from . import plan as plan_commands
 from . import sim as sim_commands
@@ -37,6 +38,7 @@ def root(
 plan_commands.register(app)
 sim_commands.register(app)
 devices_commands.register(app)
+agent_commands.register(app)
 
 
 def main() -> None:

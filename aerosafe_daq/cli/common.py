@@ -31,6 +31,10 @@ def reporting() -> Iterator[None]:
         raise typer.Exit(EXIT_USAGE) from None
 
 
+class ArgumentError(AerosafeError, ValueError):
+    """A command-line value that cannot be used."""
+
+
 def print_error(exc: AerosafeError) -> None:
     if isinstance(exc, ProtocolError):
         for problem in exc.problems:

@@ -7,19 +7,14 @@ from pathlib import Path
 import typer
 
 from ..devices.catalog import PURIFIERS
-from ..errors import AerosafeError
 from ..protocol import load_testbed
 from ..protocol.plan import AcState, CoughSequence, PurifierState, SettleRule, Trial
 from ..protocol.testbed import Testbed
-from .common import reporting
+from .common import ArgumentError, reporting
 
 app = typer.Typer(help="The simulated testbed on its own.", no_args_is_help=True)
 
 DEFAULT_TESTBED = Path("protocols/testbeds/chamber-3x3.yaml")
-
-
-class ArgumentError(AerosafeError, ValueError):
-    """A command-line value that cannot be used."""
 
 
 def register(root: typer.Typer) -> None:

@@ -30,11 +30,16 @@ PM_FIELDS = ("pm1_0", "pm2_5", "pm4_0", "pm10", "nc0_5", "nc1_0", "nc2_5", "nc4_
 class DeviceError(AerosafeError, RuntimeError):
     """A device failed. ``code`` and ``meaning`` are the device's own, when it gave one."""
 
-    def __init__(self, message: str, *, role: str = "", code: int | None = None,
+    def __init__(self, message: str, *, role: str = "", code: int | str | None = None,
                  meaning: str = ""):
         self.role, self.code, self.meaning = role, code, meaning
         where = f"{role}: " if role else ""
-        detail = f" (device code 0x{code:02x}: {meaning})" if code is not None else ""
+        if code is None:
+            detail = ""
+        elif isinstance(code, int):
+            detail = f" (device code 0x{code:02x}: {meaning})"
+        else:
+            detail = f" (code {code}{': ' + meaning if meaning else ''})"
         super().__init__(f"{where}{message}{detail}")
 
 

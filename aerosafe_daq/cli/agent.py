@@ -1,0 +1,92 @@
+"""``aerosafe agent``: serve the rover agent protocol on the robot (docs/agent-protocol.md)."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from pathlib import Path
+
+import typer
+
+from .common import ArgumentError, reporting
+from .sim import DEFAULT_TESTBED
+
+
+def register(root: typer.Typer) -> None:
+    root.command("agent")(agent)
+
+
+def agent(
+    listen: str = typer.Option("127.0.0.1:7300", help="HOST:PORT to serve (0.0.0.0:7300 for "
+                               "the whole LAN; port 0 picks a free one), or serial:/dev/ttyAMA0."),
+    backend: str = typer.Option("sim", help="Motion backend: sim, or one a plug-in provides."),
+    testbed: Path | None = typer.Option(None, help="Testbed file whose grid the rover drives "
+                                        f"on (sim default: {DEFAULT_TESTBED})."),
+    layout: str = typer.Option("base", help="Furniture layout of the testbed."),
+    speed: float = typer.Option(0.2, help="Driving speed of the sim backend (m/s)."),
+    start_cell: str = typer.Option("", help="ROW,COL where the rover starts (default: the "
+                                   "home of --role, else the first accessible cell)."),
+    role: str = typer.Option("", help="cougher or purifier: start at that agent's home cell."),
+    goto_timeout: float = typer.Option(120.0, help="Longest goto (s) when a request gives no "
+                                       "timeout_s."),
+) -> None:
+    """Serve goto/pose/stop/ping for one rover until Ctrl-C (or SIGTERM); the rover stops then."""
+    with reporting():
+        from ..agent.server import BackendOptions, open_backend, open_server
+        from ..protocol import load_testbed
+
+        if testbed is None and backend == "sim":
+            testbed = DEFAULT_TESTBED
+        bed = load_testbed(testbed) if testbed is not None else None
+        cell, heading = _start(bed, start_cell, role)
+        if not 0 < goto_timeout <= 3600:
+            raise ArgumentError(f"--goto-timeout {goto_timeout:g} s: use more than 0 and at "
+                                "most 3600 s")
+        motion = open_backend(backend, BackendOptions(
+            testbed=bed, layout=layout, speed_m_per_s=speed, start_cell=cell,
+            start_heading=heading))
+        try:
+            server = open_server(listen, motion, goto_timeout_s=goto_timeout)
+            where = server.address
+            where = f"{where[0]}:{where[1]}" if isinstance(where, tuple) else where
+            print(f"aerosafe agent: {backend} backend serving on {where}"
+                  f"{f' (testbed {bed.name})' if bed else ''}; Ctrl-C stops", flush=True)
+            _serve_until_interrupted(server)
+        finally:
+            motion.close()
+        print("aerosafe agent: stopped", flush=True)
+
+
+def _serve_until_interrupted(server) -> None:
+    """Serve in this thread; SIGTERM (systemd, kill) ends it like Ctrl-C, rover halted."""
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def _start(bed, start_cell: str, role: str) -> tuple[tuple[int, int] | None, str]:
+    if start_cell:
+        try:
+            row, col = (int(v) for v in start_cell.split(","))
+        except ValueError:
+            raise ArgumentError(f"--start-cell {start_cell!r}: write ROW,COL, e.g. 0,2") from None
+        return (row, col), "N"
+    if role:
+        agents = bed.agents if bed is not None else {}
+        if role not in agents:
+            raise ArgumentError(f"--role {role!r}: the testbed has homes for "
+                                f"{', '.join(agents) or 'no agent'}")
+        return agents[role].home, agents[role].heading
+    return None, "N"
