@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import typer
@@ -63,6 +64,28 @@ def trial(
                        f"{conditions.orientation}, AC {conditions.ac.label()}, "
                        f"purifier {conditions.purifier.label()}")
             print(f"wrote {plot}")
+
+
+@app.command("sps30")
+def sps30(
+    replay: Path | None = typer.Option(None, help="CSV or EDF log to replay, a row a second."),
+    count: int = typer.Option(1, help="How many emulated sensors."),
+    link_dir: Path | None = typer.Option(None, help="Also name them DIR/sps30-NN."),
+) -> None:
+    """Emulate SPS30s on pseudo-terminals until Ctrl-C, printing their ports (bring-up)."""
+    with reporting():
+        from ..sim.emulators.sps30_shdlc import serve_emulated_sensors
+
+        emulators = serve_emulated_sensors(count, replay, link_dir=link_dir)
+    try:
+        for emulator in emulators:
+            print(f"{emulator.port}  SPS30 {emulator.model.serial}", flush=True)
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for emulator in emulators:
+            emulator.close()
 
 
 def _cell(text: str, what: str) -> tuple[int, int]:
