@@ -20,6 +20,7 @@ from typing import Self
 from sensirion_i2c_driver import CrcCalculator
 
 from ...clock import Clock
+from .faults import Faults
 from .sps30_shdlc import IDLE, MEASURING, PRODUCT_TYPE, SLEEP, Source, Sps30Model
 
 CRC8 = CrcCalculator(8, 0x31, 0xFF, 0x00)
@@ -63,7 +64,7 @@ class Sps30I2cEmulator:
         self.address = address
         self.plugged = True
         self.transfers = 0
-        self._faults: dict[str, int | None] = {}
+        self._faults = Faults()
         self._answer = b""
         self._interface_awake = True
         self._lock = threading.Lock()
@@ -111,24 +112,13 @@ class Sps30I2cEmulator:
                 self.model.power_on()
                 self.plugged = True
 
-    def _take(self, fault: str) -> bool:
-        if fault not in self._faults:
-            return False
-        left = self._faults[fault]
-        if left is not None:
-            if left <= 1:
-                del self._faults[fault]
-            else:
-                self._faults[fault] = left - 1
-        return True
-
     # ---- the bus -----------------------------------------------------------------------------
     def transceive(self, slave_address: int, tx_data: bytes | None, rx_length: int | None,
                    read_delay: float, timeout: float) -> tuple[int, object, bytes]:
         """One write and/or read: ``(status, error, rx_bytes)`` as transceiver API 1 says."""
         with self._lock:
             self.transfers += 1
-            if slave_address != self.address or not self.plugged or self._take("nack"):
+            if slave_address != self.address or not self.plugged or self._faults.take("nack"):
                 return STATUS_NACK, "no acknowledge", b""
             if tx_data:
                 words = strip_crc(bytes(tx_data[2:]))
@@ -140,7 +130,7 @@ class Sps30I2cEmulator:
             if not rx_length:
                 return STATUS_OK, None, b""
             rx = bytearray(with_crc(self._answer)[:rx_length].ljust(rx_length, b"\xff"))
-            if self._take("crc") and len(rx) >= 3:
+            if self._faults.take("crc") and len(rx) >= 3:
                 rx[2] ^= 0x5A
             return STATUS_OK, None, bytes(rx)
 

@@ -36,6 +36,7 @@ from typing import Self
 from ...clock import Clock, RealClock
 from ...devices.base import PM_FIELDS
 from ...errors import AerosafeError
+from .faults import Faults
 
 Values = tuple[float, ...]
 """The ten SPS30 outputs in ``PM_FIELDS`` order (ug/m3, #/cm3, um)."""
@@ -305,7 +306,7 @@ class Sps30ShdlcEmulator:
         self.link = Path(link) if link is not None else None
         self.wire: deque[tuple[str, bytes]] = deque(maxlen=512)
         """The frames received (``"rx"``) and sent (``"tx"``, junk included), newest last."""
-        self._faults: dict[str, int | None] = {}
+        self._faults = Faults()
         self._junk, self._error_code = b"", NOT_ALLOWED
         self._lock = threading.Lock()
         self._master: int | None = None
@@ -402,17 +403,6 @@ class Sps30ShdlcEmulator:
                 self._plug()
         self._wake()
 
-    def _take(self, fault: str) -> bool:
-        if fault not in self._faults:
-            return False
-        left = self._faults[fault]
-        if left is not None:
-            if left <= 1:
-                del self._faults[fault]
-            else:
-                self._faults[fault] = left - 1
-        return True
-
     # ---- the pseudo-terminal -----------------------------------------------------------------
     def _plug(self) -> None:
         master, slave = os.openpty()
@@ -481,7 +471,7 @@ class Sps30ShdlcEmulator:
             request = decode_request(raw)
             answer = self._respond(*request) if request is not None else None
             if answer is not None and self._master is not None:
-                if self._take("junk"):
+                if self._faults.take("junk"):
                     answer = self._junk + answer
                 self.wire.append(("tx", answer))
                 with contextlib.suppress(OSError):  # a full buffer loses it, as a line would
@@ -496,16 +486,16 @@ class Sps30ShdlcEmulator:
         if self.model.mode == SLEEP and (command != 0x11 or not self._interface_awake):
             self._interface_awake = True  # a first wake-up only wakes the interface
             return None
-        if self._take("silence"):
+        if self._faults.take("silence"):
             return None
-        if self._take("error"):
+        if self._faults.take("error"):
             state, payload = self._error_code, b""
         else:
             state, payload = self._execute(command, data)
         if self.model.status_register & ERROR_BITS:
             state |= 0x80  # the device error flag: look at the status register
         return encode_response(self.address, command, state, payload,
-                               corrupt=self._take("checksum"))
+                               corrupt=self._faults.take("checksum"))
 
     def _execute(self, command: int, data: bytes) -> tuple[int, bytes]:
         m, ok, refused = self.model, (0, b""), (NOT_ALLOWED, b"")
