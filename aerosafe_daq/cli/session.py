@@ -1,0 +1,27 @@
+"""``aerosafe recover``: make a torn session whole again."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from .common import reporting
+
+
+def register(root: typer.Typer) -> None:
+    root.command("recover")(recover)
+
+
+def recover(session: Path = typer.Argument(..., help="The session folder.")) -> None:
+    """Salvage a torn recording.mcap (the run was killed) and rebuild the Parquet tables."""
+    with reporting():
+        from ..recording import recover as salvage
+
+        summary = salvage(session)
+    total = sum(summary.messages.values())
+    kept = f"; the torn file is kept as {summary.torn_path}" if summary.torn_path else ""
+    print(f"recovered {total} messages from {summary.path} "
+          f"({', '.join(f'{t}: {n}' for t, n in sorted(summary.messages.items()))}){kept}")
+    if summary.tear:
+        print(f"the recording ended early: {summary.tear}")

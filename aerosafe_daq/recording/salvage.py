@@ -1,0 +1,211 @@
+"""Recover a session whose process died: a torn ``recording.mcap`` becomes a finished one.
+
+A killed recorder leaves the MCAP without its summary, so ``make_reader`` cannot open it. It
+is read linearly (``NonSeekingReader``) up to the tear: every complete chunk comes back, the
+partial one at the tear cannot (the writer flushes every ``flush_interval_s``, so that is at
+most the last flush interval). Those messages are re-written into a new, indexed MCAP, the
+original is kept as ``recording.mcap.torn``, and the Parquet tables are rebuilt from it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.writer import CompressionType, Writer
+
+from ..devices.base import PM_FIELDS
+from ..errors import AerosafeError
+from .export import (
+    EVENTS_NAME,
+    MCAP_NAME,
+    PM_NAME,
+    SESSION_NAME,
+    TRIALS_NAME,
+    build_tables,
+    iso_utc,
+    write_json_atomic,
+    write_table_atomic,
+)
+
+MAGIC = b"\x89MCAP0\r\n"
+
+
+class SalvageError(AerosafeError, ValueError):
+    """A recording cannot be recovered at all (missing, empty, not MCAP)."""
+
+
+@dataclass
+class RecoverySummary:
+    """What :func:`recover` brought back."""
+
+    path: Path
+    messages: dict[str, int] = field(default_factory=dict)
+    """Messages recovered per topic."""
+    last_log_time_ns: int | None = None
+    torn_path: Path | None = None
+    """Where the torn original was kept; ``None`` when the file was already finished."""
+    tear: str | None = None
+    """Why reading stopped early, when it did."""
+    bytes_read: int = 0
+    skipped: int = 0
+    """Complete messages that could not be decoded into table rows (kept in the MCAP)."""
+
+    @property
+    def total(self) -> int:
+        return sum(self.messages.values())
+
+
+def _finished(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return make_reader(f).get_summary() is not None
+    except Exception:
+        return False
+
+
+def _linear(path: Path, summary: RecoverySummary) -> Iterator[tuple]:
+    """Every complete (schema, channel, message) up to the tear, in file order."""
+    with open(path, "rb") as f:
+        try:
+            yield from NonSeekingReader(f).iter_messages(log_time_order=False)
+        except Exception as exc:  # EndOfFile, McapError, lz4/struct errors at the tear
+            summary.tear = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        summary.bytes_read = f.tell()
+
+
+def _torn_name(path: Path) -> Path:
+    torn = path.with_name(path.name + ".torn")
+    n = 1
+    while torn.exists():
+        torn = path.with_name(f"{path.name}.torn.{n}")
+        n += 1
+    return torn
+
+
+class _Rows:
+    def __init__(self) -> None:
+        self.pm: list[tuple] = []
+        self.events: list[tuple] = []
+        self.skipped = 0
+
+    def add(self, topic: str, log_ns: int, data: bytes) -> None:
+        try:
+            if topic.startswith("/pm/"):
+                body = json.loads(data)
+                values = tuple(float(body[k]) for k in PM_FIELDS)
+                self.pm.append((topic[len("/pm/"):], body.get("trial"), log_ns, values))
+            elif topic == "/events":
+                body = json.loads(data)
+                self.events.append((log_ns, body.get("trial"), body["source"], body["kind"],
+                                    body.get("value")))
+        except (ValueError, KeyError, TypeError):
+            self.skipped += 1
+
+
+def recover(session_dir: str | Path) -> RecoverySummary:
+    """Rebuild a finished ``recording.mcap`` and the Parquet tables of a session folder.
+
+    A torn recording is kept as ``recording.mcap.torn``; an already finished one is left
+    alone and only the tables are rebuilt. Raises :class:`SalvageError` when there is nothing
+    to recover (no file, 0 bytes, not MCAP).
+    """
+    folder = Path(session_dir)
+    path = folder / MCAP_NAME
+    if not path.is_file():
+        raise SalvageError(f"{path}: no recording here; is this a session folder?")
+    if path.stat().st_size == 0:
+        raise SalvageError(f"{path}: empty file (0 bytes): the process ended before its first "
+                           "flush; nothing to recover")
+    with open(path, "rb") as f:
+        head = f.read(len(MAGIC))
+    if head != MAGIC:
+        raise SalvageError(f"{path}: not an MCAP file (starts with {head[:8]!r}); "
+                           "nothing to recover")
+    summary = RecoverySummary(path=path)
+    rows = _Rows()
+    if _finished(path):
+        for _schema, channel, msg in _linear(path, summary):
+            _count(summary, channel.topic, msg.log_time)
+            rows.add(channel.topic, msg.log_time, msg.data)
+    else:
+        _rewrite(path, summary, rows)
+    summary.skipped = rows.skipped
+    session = _session_id(folder)
+    pm, events, trials = build_tables(session, rows.pm, rows.events, open_status="torn")
+    for name, table in ((PM_NAME, pm), (EVENTS_NAME, events), (TRIALS_NAME, trials)):
+        write_table_atomic(table, folder / name)
+    _note_recovery(folder, session, summary)
+    return summary
+
+
+def _count(summary: RecoverySummary, topic: str, log_ns: int) -> None:
+    summary.messages[topic] = summary.messages.get(topic, 0) + 1
+    if summary.last_log_time_ns is None or log_ns > summary.last_log_time_ns:
+        summary.last_log_time_ns = log_ns
+
+
+def _rewrite(path: Path, summary: RecoverySummary, rows: _Rows) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    schemas: dict[int, int] = {}
+    channels: dict[int, int] = {}
+    seen: set[tuple[str, int, int]] = set()
+    try:
+        with open(tmp, "wb") as out:
+            writer = Writer(out, compression=CompressionType.LZ4)
+            writer.start(profile="", library="aerosafe_daq recover")
+            for schema, channel, msg in _linear(path, summary):
+                key = (channel.topic, msg.sequence, msg.log_time)
+                if key in seen:  # a record read twice must not become two samples
+                    continue
+                seen.add(key)
+                if channel.id not in channels:
+                    sid = 0
+                    if schema is not None:
+                        if schema.id not in schemas:
+                            schemas[schema.id] = writer.register_schema(
+                                schema.name, schema.encoding, schema.data)
+                        sid = schemas[schema.id]
+                    channels[channel.id] = writer.register_channel(
+                        channel.topic, channel.message_encoding, sid, dict(channel.metadata))
+                writer.add_message(channels[channel.id], log_time=msg.log_time,
+                                   publish_time=msg.publish_time, sequence=msg.sequence,
+                                   data=msg.data)
+                _count(summary, channel.topic, msg.log_time)
+                rows.add(channel.topic, msg.log_time, msg.data)
+            writer.finish()
+            out.flush()
+            os.fsync(out.fileno())
+        summary.torn_path = _torn_name(path)
+        os.replace(path, summary.torn_path)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _session_id(folder: Path) -> str:
+    try:
+        return str(json.loads((folder / SESSION_NAME).read_text())["session"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return folder.name
+
+
+def _note_recovery(folder: Path, session: str, summary: RecoverySummary) -> None:
+    meta_path = folder / SESSION_NAME
+    try:
+        meta: dict[str, Any] = json.loads(meta_path.read_text())
+    except (OSError, ValueError):
+        meta = {"schema_version": 1, "session": session}
+    meta["recovered"] = {
+        "messages": summary.total, "per_topic": summary.messages, "tear": summary.tear,
+        "torn_file": summary.torn_path.name if summary.torn_path else None,
+        "last_log_time": (iso_utc(summary.last_log_time_ns)
+                          if summary.last_log_time_ns is not None else None)}
+    if meta.get("end") is None and summary.last_log_time_ns is not None:
+        meta["end"] = iso_utc(summary.last_log_time_ns)
+    write_json_atomic(meta, meta_path)

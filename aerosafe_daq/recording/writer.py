@@ -1,0 +1,392 @@
+"""Record a session live: one MCAP on a writer thread, Parquet tables at each trial's end.
+
+Producers (sensor loops, the audio callback, the engine) call :meth:`Recorder.pm`,
+:meth:`~Recorder.audio`, :meth:`~Recorder.event` and :meth:`~Recorder.pose`. These never
+block: they put onto a bounded queue and, when it is full, drop the item and count it (the
+writer thread records each run of drops as a ``recorder``/``dropped`` event). The writer thread
+owns the ``mcap.Writer``, flushes it every ``flush_interval_s`` of wall time (so a SIGKILL loses
+at most that, plus what was still queued) and keeps the rows the Parquet tables are built from.
+
+Topics: ``/pm/<sensor>`` and ``/pose/<agent>`` and ``/events`` are JSON with a JSON schema.
+``/audio/<mic>`` uses :data:`AUDIO_ENCODING`: ``uint32 LE header length | JSON header |
+interleaved int16 LE PCM`` (Foxglove's RawAudio is protobuf only, and protobuf is not a
+dependency). The whole file is lz4-compressed: mcap compresses per file, and zstd gains nothing
+on PCM. ``log_time`` is session epoch ns (one wall/monotonic anchor taken at start);
+``publish_time`` is the source's own stamp (host ``monotonic_ns``, or a device time if given).
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from ..clock import Clock, RealClock
+from ..devices.base import PM_FIELDS, AudioBlock, PmSample, Pose
+from ..errors import AerosafeError
+from .export import (
+    EVENTS_NAME,
+    MCAP_NAME,
+    PM_NAME,
+    SESSION_NAME,
+    TRIALS_NAME,
+    build_tables,
+    iso_utc,
+    session_meta,
+    write_json_atomic,
+    write_table_atomic,
+)
+
+AUDIO_ENCODING = "x-aerosafe-pcm"
+"""Message encoding of ``/audio/<mic>``: u32 LE header length, JSON header, int16 LE PCM."""
+
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+PM_SCHEMA = {"type": "object", "title": "aerosafe.PmSample",
+             "properties": {**{k: _NUM for k in PM_FIELDS}, "host_ns": _INT, "status": _INT,
+                            "trial": {"type": ["integer", "null"]}},
+             "required": [*PM_FIELDS, "host_ns", "status"]}
+EVENT_SCHEMA = {"type": "object", "title": "aerosafe.Event",
+                "properties": {"source": {"type": "string"}, "kind": {"type": "string"},
+                               "value": {}, "trial": {"type": ["integer", "null"]},
+                               "host_ns": _INT},
+                "required": ["source", "kind", "value"]}
+POSE_SCHEMA = {"type": "object", "title": "aerosafe.Pose",
+               "properties": {"cell": {"type": "array", "items": _INT},
+                              "heading": {"type": "string"}, "moving": {"type": "boolean"},
+                              "x_m": {"type": ["number", "null"]},
+                              "y_m": {"type": ["number", "null"]}, "host_ns": _INT},
+               "required": ["cell", "heading", "host_ns"]}
+AUDIO_SCHEMA = {"type": "object", "title": "aerosafe.AudioBlockHeader",
+                "description": "Header of an x-aerosafe-pcm message; PCM follows it.",
+                "properties": {"adc_ns": _INT, "first_frame": _INT, "overflow": {},
+                               "samplerate": _INT, "channels": _INT,
+                               "format": {"const": "pcm-s16le"}},
+                "required": ["adc_ns", "first_frame", "samplerate", "channels", "format"]}
+_SCHEMAS = {"pm": PM_SCHEMA, "events": EVENT_SCHEMA, "pose": POSE_SCHEMA, "audio": AUDIO_SCHEMA}
+_STOP = object()
+
+
+class RecordingError(AerosafeError, RuntimeError):
+    """The recorder cannot do what was asked (folder in use, writer stuck or stopped)."""
+
+
+def epoch_anchor_ns(clock: Clock) -> int:
+    """Offset that maps ``clock.monotonic_ns()`` to UTC epoch ns, from one wall/mono anchor."""
+    m0 = clock.monotonic_ns()
+    wall = clock.time_ns()
+    m1 = clock.monotonic_ns()
+    return wall - (m0 + m1) // 2
+
+
+def encode_audio(block: AudioBlock, samplerate: int) -> bytes:
+    """One audio message: header length, JSON header, interleaved int16 little-endian PCM."""
+    frames = np.asarray(block.frames)
+    if frames.ndim == 1:
+        frames = frames[:, None]
+    header = json.dumps({"adc_ns": int(block.adc_ns), "first_frame": int(block.first_frame),
+                         "overflow": bool(block.overflow), "samplerate": int(samplerate),
+                         "channels": int(frames.shape[1]), "format": "pcm-s16le"}).encode()
+    pcm = np.ascontiguousarray(frames, dtype="<i2").tobytes()
+    return len(header).to_bytes(4, "little") + header + pcm
+
+
+def decode_audio(data: bytes) -> dict[str, Any]:
+    """The header fields of an audio message plus ``frames``, int16 ``(frames, channels)``."""
+    size = int.from_bytes(data[:4], "little")
+    header = json.loads(data[4:4 + size])
+    pcm = np.frombuffer(data, dtype="<i2", offset=4 + size)
+    header["frames"] = pcm.reshape(-1, header["channels"]).astype(np.int16)
+    return header
+
+
+class _Snapshot:
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self.pm: list = []
+        self.events: list = []
+
+
+class Recorder:
+    """Writes one session folder: ``recording.mcap`` live, tables and ``session.json``.
+
+    ``meta`` is what the caller knows (protocol, protocol_hash, testbed, device_profile,
+    sensors, operator, seed); secrets are removed before it is written. Use as a context
+    manager, or call :meth:`finish`.
+    """
+
+    def __init__(self, session_dir: str | Path, *, meta: dict[str, Any] | None = None,
+                 session_id: str | None = None, clock: Clock | None = None,
+                 queue_size: int = 20000, flush_interval_s: float = 0.5,
+                 chunk_size_bytes: int = 1 << 20, control_timeout_s: float = 10.0):
+        self.dir = Path(session_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.dir / MCAP_NAME
+        if self.path.exists():
+            raise RecordingError(f"{self.path} already exists: recover it or use a new session")
+        self.session_id = session_id or self.dir.name
+        self.clock = clock or RealClock()
+        self.offset_ns = epoch_anchor_ns(self.clock)
+        self.flush_interval_s = flush_interval_s
+        self.control_timeout_s = control_timeout_s
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._lock = threading.Lock()
+        self._dropped = 0
+        self._drops_noted = 0
+        self.written = 0
+        self.errors = 0
+        self.last_error: str | None = None
+        self._trial: int | None = None
+        self._order: list[int] = []
+        self._pm_rows: list[tuple] = []
+        self._event_rows: list[tuple] = []
+        self._finished = False
+        self._file = open(self.path, "wb")  # noqa: SIM115 - closed by the writer thread
+        self._mcap = Writer(self._file, chunk_size=chunk_size_bytes,
+                            compression=CompressionType.LZ4)
+        self._mcap.start(profile="", library="aerosafe_daq")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[int, int] = {}
+        self._mcap.flush()
+        start_ns = self.now_ns()
+        self.meta = session_meta(self.session_id, meta or {}, start_ns=start_ns,
+                                 anchor_offset_ns=self.offset_ns)
+        write_json_atomic(self.meta, self.dir / SESSION_NAME)
+        self._thread = threading.Thread(target=self._run, name=f"recorder-{self.session_id}",
+                                        daemon=True)
+        self._thread.start()
+
+    # -- time ------------------------------------------------------------------------------
+    def epoch_ns(self, host_ns: int) -> int:
+        """Session epoch ns (UTC) of a host ``monotonic_ns`` stamp."""
+        return int(host_ns) + self.offset_ns
+
+    def now_ns(self) -> int:
+        return self.epoch_ns(self.clock.monotonic_ns())
+
+    # -- producers: never block --------------------------------------------------------------
+    def pm(self, sensor: str, sample: PmSample, *, device_ns: int | None = None) -> bool:
+        """Queue one SPS30 reading; False when dropped (queue full or recorder finished)."""
+        return self._offer(("pm", sensor, sample, self._trial, device_ns))
+
+    def audio(self, mic: str, block: AudioBlock, samplerate: int) -> bool:
+        """Queue one audio block (copied now, so the caller may reuse its buffer)."""
+        return self._offer(("audio", mic, encode_audio(block, samplerate), block.adc_ns))
+
+    def event(self, source: str, kind: str, value: Any = None, *, trial: int | None = None,
+              host_ns: int | None = None) -> bool:
+        """Queue one event (relay, rover, purifier, ac, prompt, interlock...)."""
+        host_ns = self.clock.monotonic_ns() if host_ns is None else host_ns
+        trial = self._trial if trial is None else trial
+        return self._offer(("event", source, kind, value, trial, host_ns))
+
+    def pose(self, agent: str, pose: Pose, *, host_ns: int | None = None) -> bool:
+        """Queue one pose of a rover."""
+        host_ns = self.clock.monotonic_ns() if host_ns is None else host_ns
+        return self._offer(("pose", agent, pose, host_ns))
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        """Counters: written, dropped, errors, queued, last_error."""
+        return {"written": self.written, "dropped": self._dropped, "errors": self.errors,
+                "queued": self._queue.qsize(), "last_error": self.last_error}
+
+    def _offer(self, item: tuple) -> bool:
+        if not self._finished:
+            try:
+                self._queue.put_nowait(item)
+                return True
+            except queue.Full:
+                pass
+        with self._lock:
+            self._dropped += 1
+        return False
+
+    # -- control: the engine's calls, which wait (bounded) ----------------------------------
+    def begin_trial(self, trial: Any, *, host_ns: int | None = None) -> None:
+        """Start ``trial`` (a ``protocol.plan.Trial``): later samples belong to it."""
+        index = int(trial.index)
+        host_ns = self.clock.monotonic_ns() if host_ns is None else host_ns
+        self._trial = index  # before the event: no sample of this trial goes untagged
+        self._control(("event", "engine", "trial_start", trial.to_dict(), index, host_ns))
+        self._order.append(index)
+
+    def mark_cough(self, *, host_ns: int | None = None, number: int = 1) -> None:
+        """A cough's valve opened; the trial's first one is ``t = 0``."""
+        host_ns = self.clock.monotonic_ns() if host_ns is None else host_ns
+        self._control(("event", "engine", "cough", {"number": number}, self._trial, host_ns))
+
+    def end_trial(self, trial_index: int, status: str = "done", *,
+                  conditions: dict[str, Any] | None = None, host_ns: int | None = None) -> None:
+        """End a trial and export the Parquet tables of everything recorded so far.
+
+        ``conditions`` overrides trial columns decided live (``purifier_row``, ``purifier_col``
+        for a policy placement, say).
+        """
+        host_ns = self.clock.monotonic_ns() if host_ns is None else host_ns
+        value = {"status": status, "conditions": dict(conditions or {})}
+        self._control(("event", "engine", "trial_end", value, int(trial_index), host_ns))
+        if self._trial == trial_index:
+            self._trial = None
+        self.export()
+
+    def export(self) -> None:
+        """Write pm, events and trials Parquet tables (each whole, then renamed)."""
+        snap = _Snapshot()
+        self._control(("export", snap))
+        if not snap.done.wait(self.control_timeout_s):
+            raise RecordingError(f"{self.path}: writer did not answer within "
+                                 f"{self.control_timeout_s:g} s; tables not exported")
+        self._write_tables(snap.pm, snap.events, open_status="running")
+
+    def update_meta(self, **fields: Any) -> None:
+        """Merge ``fields`` into session.json and rewrite it atomically."""
+        self.meta = session_meta(self.session_id, {**self.meta, **fields})
+        write_json_atomic(self.meta, self.dir / SESSION_NAME)
+
+    def finish(self) -> None:
+        """Drain the queue, finish the MCAP (summary and index), write tables and session.json."""
+        if self._finished:
+            return
+        try:
+            self._queue.put(_STOP, timeout=self.control_timeout_s)
+        except queue.Full as exc:
+            raise RecordingError(f"{self.path}: writer queue stuck full; cannot finish") from exc
+        self._finished = True
+        self._thread.join(self.control_timeout_s + 30)
+        if self._thread.is_alive():
+            raise RecordingError(f"{self.path}: writer thread did not stop; MCAP left unfinished")
+        self._write_tables(self._pm_rows, self._event_rows, open_status="unfinished")
+        end = self.now_ns()
+        self.update_meta(end=iso_utc(end), end_ns=end, order=list(self._order),
+                         recording={"messages": self.written, "dropped": self._dropped,
+                                    "errors": self.errors, "last_error": self.last_error})
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.finish()
+
+    def _control(self, item: tuple) -> None:
+        if self._finished or not self._thread.is_alive():
+            raise RecordingError(f"{self.path}: recorder already finished")
+        try:
+            self._queue.put(item, timeout=self.control_timeout_s)
+        except queue.Full as exc:
+            raise RecordingError(f"{self.path}: writer queue full for "
+                                 f"{self.control_timeout_s:g} s (disk stalled?)") from exc
+
+    def _write_tables(self, pm_rows: list, event_rows: list, open_status: str) -> None:
+        tables = build_tables(self.session_id, pm_rows, event_rows, open_status=open_status)
+        for name, table in zip((PM_NAME, EVENTS_NAME, TRIALS_NAME), tables, strict=True):
+            write_table_atomic(table, self.dir / name)
+
+    # -- the writer thread ------------------------------------------------------------------
+    def _run(self) -> None:
+        next_flush = time.monotonic() + self.flush_interval_s
+        while True:
+            try:
+                item = self._queue.get(timeout=max(0.0, next_flush - time.monotonic()))
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                break
+            if item is not None:
+                try:
+                    self._handle(item)
+                except Exception as exc:  # a failing write must not kill acquisition
+                    self.errors += 1
+                    self.last_error = f"{type(exc).__name__}: {exc}"
+            if time.monotonic() >= next_flush:
+                self._safe(self._note_drops)
+                self._safe(self._mcap.flush)
+                next_flush = time.monotonic() + self.flush_interval_s
+        self._safe(self._note_drops)
+        self._safe(self._mcap.finish)
+        self._safe(self._file.close)
+
+    def _safe(self, fn) -> None:
+        try:
+            fn()
+        except Exception as exc:
+            self.errors += 1
+            self.last_error = f"{type(exc).__name__}: {exc}"
+
+    def _handle(self, item: tuple) -> None:
+        kind = item[0]
+        if kind == "pm":
+            _, sensor, s, trial, device_ns = item
+            body = {**s.values(), "host_ns": int(s.host_ns), "status": int(s.status),
+                    "trial": trial}
+            log = self.epoch_ns(s.host_ns)
+            self._add("pm", f"/pm/{sensor}", log, device_ns or s.host_ns, _json(body))
+            self._pm_rows.append((sensor, trial, log, tuple(float(body[k]) for k in PM_FIELDS)))
+        elif kind == "event":
+            _, source, ev_kind, value, trial, host_ns = item
+            self._write_event(source, ev_kind, value, trial, host_ns)
+        elif kind == "audio":
+            _, mic, data, adc_ns = item
+            self._add("audio", f"/audio/{mic}", self.epoch_ns(adc_ns), adc_ns, data)
+        elif kind == "pose":
+            _, agent, p, host_ns = item
+            body = {"cell": list(p.cell), "heading": p.heading, "moving": p.moving,
+                    "x_m": p.x_m, "y_m": p.y_m, "host_ns": int(host_ns)}
+            self._add("pose", f"/pose/{agent}", self.epoch_ns(host_ns), host_ns, _json(body))
+        elif kind == "export":
+            snap = item[1]
+            try:
+                self._mcap.flush()
+            finally:
+                snap.pm, snap.events = list(self._pm_rows), list(self._event_rows)
+                snap.done.set()
+
+    def _write_event(self, source: str, kind: str, value: Any, trial: int | None,
+                     host_ns: int) -> None:
+        body = {"source": source, "kind": kind, "value": value, "trial": trial,
+                "host_ns": int(host_ns)}
+        log = self.epoch_ns(host_ns)
+        self._add("events", "/events", log, host_ns, _json(body))
+        self._event_rows.append((log, trial, source, kind, value))
+
+    def _note_drops(self) -> None:
+        total = self._dropped
+        if total > self._drops_noted:
+            delta, self._drops_noted = total - self._drops_noted, total
+            self._write_event("recorder", "dropped", {"count": delta, "total": total},
+                              self._trial, self.clock.monotonic_ns())
+
+    def _add(self, schema: str, topic: str, log_ns: int, publish_ns: int, data: bytes) -> None:
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._register(schema, topic)
+        seq = self._sequence[channel]
+        self._sequence[channel] = seq + 1
+        self._mcap.add_message(channel, log_time=int(log_ns), publish_time=int(publish_ns),
+                               sequence=seq, data=data)
+        self.written += 1
+
+    def _register(self, schema: str, topic: str) -> int:
+        if schema not in self._schemas:
+            self._schemas[schema] = self._mcap.register_schema(
+                _SCHEMAS[schema]["title"], "jsonschema", _json(_SCHEMAS[schema]))
+        encoding = AUDIO_ENCODING if schema == "audio" else "json"
+        channel = self._mcap.register_channel(topic, encoding, self._schemas[schema])
+        self._channels[topic] = channel
+        self._sequence[channel] = 0
+        return channel
+
+
+def _json(obj: Any) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), default=str).encode()
