@@ -21,7 +21,7 @@ from sensirion_i2c_driver import CrcCalculator
 
 from ...clock import Clock
 from .faults import Faults
-from .sps30_shdlc import IDLE, MEASURING, PRODUCT_TYPE, SLEEP, Source, Sps30Model
+from .sps30_model import IDLE, MEASURING, PRODUCT_TYPE, SLEEP, Source, Sps30Model
 
 CRC8 = CrcCalculator(8, 0x31, 0xFF, 0x00)
 STATUS_OK, STATUS_NACK = 0, 2
