@@ -79,10 +79,7 @@ class Expander:
 
     def _explicit(self, i: int, entry: TrialEntry) -> list[dict]:
         values = _overlay(entry.trial, ("trials", i, "trial"))
-        try:
-            fields = self._resolve(values, ("trials", i, "trial"), in_sweep=False)
-        except _Skip:  # cannot happen outside a sweep; kept for the type checker
-            return []
+        fields = self._resolve(values, ("trials", i, "trial"), in_sweep=False)
         if fields is None:
             return []
         return [dict(fields, entry=i, repeat=r) for r in range(entry.repeats)]
