@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from aerosafe_daq.devices.catalog import PURIFIERS  # noqa: E402
+from aerosafe_daq.catalog import PURIFIERS  # noqa: E402
 from aerosafe_daq.protocol import load_testbed  # noqa: E402
 from aerosafe_daq.protocol.plan import (  # noqa: E402
     AcState,

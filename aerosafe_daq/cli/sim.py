@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from ..devices.catalog import PURIFIERS
+from ..catalog import PURIFIERS
 from ..protocol import load_testbed
 from ..protocol.plan import AcState, CoughSequence, PurifierState, SettleRule, Trial
 from ..protocol.testbed import Testbed

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from ..devices.catalog import PurifierModel
+from ..catalog import PurifierModel
 from .testbed import BASE_LAYOUT, Testbed
 
 COUGHER_ROLES = ("cougher.rover", "cougher.fog", "cougher.compressor")

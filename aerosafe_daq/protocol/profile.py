@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, PositiveInt, model_validator
 
-from ..devices.catalog import PURIFIERS, PurifierModel
+from ..catalog import PURIFIERS, PurifierModel
 from ..errors import Problem
 from .fields import Duration, Flow, Model, PositiveDuration, Speed
 from .source import Source

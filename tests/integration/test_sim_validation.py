@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from aerosafe_daq.devices.catalog import PURIFIERS
+from aerosafe_daq.catalog import PURIFIERS
 from aerosafe_daq.protocol import load_testbed
 from aerosafe_daq.protocol.plan import AcState, CoughSequence, PurifierState, SettleRule, Trial
 from aerosafe_daq.residence import fit_decay
