@@ -29,7 +29,7 @@ from aerosafe_daq.sim.emulators.vesync_cloud import (  # noqa: E402
 )
 
 EMAIL = "lab.operator@example.org"
-PASSWORD = "Tr0ub4dor&3-not-for-logs"
+PASSWORD = "fake-password-for-the-local-emulator"
 ENV = {"VESYNC_EMAIL": EMAIL, "VESYNC_PASSWORD": PASSWORD}
 ROLE = "purifier.fan"
 
