@@ -121,6 +121,8 @@ def _child_main(out_dir: str) -> None:
     scenarios = {
         "capture": lambda: _record(
             open_device("microphone", _settings(), context), out, "capture"),
+        "capture_48k": lambda: _record(
+            open_device("microphone", _settings(samplerate=48000), context), out, "capture_48k"),
         "frame_clock": lambda: _record(SoundDeviceMicrophone(
             "microphone", _settings(), context, drift_limit_s=3600.0), out, "frame_clock"),
         "slow": lambda: _record(SoundDeviceMicrophone(
@@ -180,6 +182,15 @@ def test_capture_delivers_four_channel_int16_blocks_of_block_seconds(child):
     assert result["arrived"], "the file's frames did not all arrive"
     assert result["shapes"] == [[BLOCK_FRAMES, 4]]
     assert result["dtypes"] == ["int16"]
+
+
+def test_a_48_khz_array_delivers_its_blocks_unchanged_too(child):
+    result = _scenario(child, "capture_48k")
+    assert result["arrived"] and result["shapes"] == [[4800, 4]]
+    assert result["info"]["detail"]["samplerate_hz"] == 48000
+    frames, first_frames = _in_file(child, "capture_48k")
+    assert list(first_frames) == list(range(0, len(frames), 4800)) and len(frames) >= 4 * 4800
+    np.testing.assert_array_equal(frames, pattern(FRAMES)[:len(frames)])
 
 
 def test_injected_samples_arrive_unchanged_and_in_order(child):
