@@ -29,6 +29,7 @@ $(VENV)/.stamp-dev: pyproject.toml | $(BIN)/python
 demo: $(VENV)/.stamp-demo
 	$(BIN)/aerosafe validate protocols/*.yaml
 	$(BIN)/aerosafe plan protocols/quickstart.yaml
+	$(BIN)/aerosafe run protocols/quickstart.yaml
 	$(BIN)/aerosafe sim trial --cough-cell 1,1 --orientation N --ac on:low --purifier 0,1:3 \
 		--out datasets/demo-trial.parquet --plot datasets/demo-trial.png
 

@@ -8,6 +8,7 @@ from .. import __version__
 from . import agent as agent_commands
 from . import devices as devices_commands
 from . import plan as plan_commands
+from . import run as run_commands
 from . import session as session_commands
 from . import sim as sim_commands
 from .common import state
@@ -37,6 +38,7 @@ def root(
 
 
 plan_commands.register(app)
+run_commands.register(app)
 sim_commands.register(app)
 devices_commands.register(app)
 agent_commands.register(app)

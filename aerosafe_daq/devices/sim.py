@@ -199,7 +199,7 @@ class SimAc(SimDevice):
     def set(self, power: bool, fan: str | None = None) -> None:
         self._require()
         try:
-            self.world.set_ac(bool(power), fan)
+            self.world.set_ac(bool(power), fan, self.world.ac.location)  # it stays where it is
         except SimError as exc:
             raise DeviceError(str(exc), role=self.role) from None
 
