@@ -52,3 +52,49 @@ def test_quickstart_runs_on_the_sim_into_a_session(tmp_path):
     assert list(relays[relays.trial == 0]["kind"]) == ["on", "off", "on", "off"]
     assert set(events[events.source == "engine"]["kind"]) >= {"trial_start", "cough",
                                                               "trial_end"}
+
+
+class SensorThatDies:
+    """A particle sensor that stops answering once the fog machine is on (a fake device)."""
+
+    def __init__(self, inner, world):
+        self.inner, self.world = inner, world
+        self.role = inner.role
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def read(self):
+        if self.world.relays["fog"]:
+            from aerosafe_daq.devices.base import DeviceNotConnectedError
+
+            raise DeviceNotConnectedError("unplugged", role=self.role)
+        return self.inner.read()
+
+
+def test_a_device_failing_mid_cough_aborts_the_trial_with_every_relay_off(tmp_path):
+    import pytest
+
+    from aerosafe_daq.devices.registry import DeviceContext, open_device, profile_roles
+    from aerosafe_daq.orchestrator import Engine, EngineError
+    from aerosafe_daq.recording import Recorder
+    from aerosafe_daq.sim.world import World
+
+    plan = load_protocol(PROTOCOLS / "quickstart.yaml")
+    world = World(plan.testbed, resolution_m=0.2)
+    context = DeviceContext(clock=world.clock, world=world)
+    devices = {role: open_device(role, entry, context)
+               for role, entry in profile_roles(plan.profile, world.sensor_ids)}
+    for device in devices.values():
+        device.connect()
+    devices["sensors.pm-11"] = SensorThatDies(devices["sensors.pm-11"], world)
+    with Recorder(tmp_path / "s", clock=world.clock) as recorder:
+        engine = Engine(plan, devices, world.clock, recorder, world=world)
+        with pytest.raises(EngineError, match="trial 0: sensors.pm-11: unplugged"):
+            engine.run()
+    assert world.relays == {"fog": False, "compressor": False}
+    session = Session(tmp_path / "s")
+    assert list(session.trials["status"]) == ["aborted"]
+    baseline = session.pm[session.pm.trial == 0]
+    assert len(baseline) >= 9 * 30  # the 30 s baseline of every sensor, gathered before, is kept
+    assert baseline["t"].isna().all()  # the trial never reached its cough: no time zero
