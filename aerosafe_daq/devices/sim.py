@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..sim.world import SimError, World
+from ..sim.world import RELAYS, SimError, World
 from .base import (
     AudioBlock,
     DeviceBase,
@@ -27,7 +27,6 @@ from .registry import DeviceContext
 
 SPS30_PERIOD_S = 1.0
 CLEANING_S = 10.0
-RELAYS = {"cougher.fog": "fog", "cougher.compressor": "compressor"}
 
 
 class SimDevice(DeviceBase):

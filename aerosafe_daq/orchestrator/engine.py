@@ -24,10 +24,9 @@ import numpy as np
 
 from ..devices.base import Device, DeviceError
 from ..errors import AerosafeError
-from ..protocol.plan import Plan, Prompt, Trial, timeline
+from ..protocol.plan import RELAY_ROLES, Plan, Prompt, Trial, relay_switches, timeline
 
 SAMPLE_PERIOD_S = 1.0
-RELAY_ROLES = {"cougher.fog", "cougher.compressor"}
 
 
 class EngineError(AerosafeError, RuntimeError):
@@ -134,9 +133,7 @@ class Engine:
         sensors = self._sensors()
         start = -trial.cough.fog_s - trial.baseline_s
         origin = self.clock.now_s - start  # clock time of t = 0, the first cough
-        # the timeline's own order at equal times: the fog closes before the valve opens
-        switches = [(a.t_s, a.role, a.command == "on", a.detail)
-                    for a in timeline(trial) if a.t_s is not None and a.role in RELAY_ROLES]
+        switches = [(a.t_s, a.role, a.command == "on", a.detail) for a in relay_switches(trial)]
         baseline: dict[str, list[float]] = {}
         t = start
         while t <= trial.record_s + 1e-9:

@@ -14,6 +14,7 @@ from ..catalog import PurifierModel
 from .testbed import BASE_LAYOUT, Testbed
 
 COUGHER_ROLES = ("cougher.rover", "cougher.fog", "cougher.compressor")
+RELAY_ROLES = ("cougher.fog", "cougher.compressor")
 PURIFIER_ROLES = ("purifier.rover", "purifier.fan")
 
 
@@ -189,3 +190,9 @@ def timeline(trial: Trial) -> list[Action]:
     if trial.settle.until != "none":
         out.append(Action(trial.record_s, "engine", "settle", trial.settle.label()))
     return sorted(out, key=lambda a: (a.t_s is not None, a.t_s or 0.0))
+
+
+def relay_switches(trial: Trial) -> list[Action]:
+    """The cough emulator's relay edges of ``trial``, in the order to make them: by time, and
+    at equal times as the timeline has them (the fog closes before the valve opens)."""
+    return [a for a in timeline(trial) if a.t_s is not None and a.role in RELAY_ROLES]

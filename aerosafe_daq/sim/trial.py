@@ -10,11 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ..protocol.plan import Trial, timeline
+from ..protocol.plan import Trial, relay_switches
 from .aerosol import FIELDS
-from .world import SimError, World
-
-RELAYS = {"cougher.fog": "fog", "cougher.compressor": "compressor"}
+from .world import RELAYS, SimError, World
 
 
 def run_trial(world: World, trial: Trial, session: str = "sim") -> pd.DataFrame:
@@ -29,26 +27,26 @@ def run_trial(world: World, trial: Trial, session: str = "sim") -> pd.DataFrame:
         world.place("purifier", trial.purifier.cell)
     world.set_purifier(trial.purifier.power, trial.purifier.cell, trial.purifier.cadr_m3_per_s,
                        trial.purifier.fan)
-    switches = sorted((a.t_s, RELAYS[a.role], a.command == "on") for a in timeline(trial)
-                      if a.t_s is not None and a.role in RELAYS)
+    pending = [(a.t_s, RELAYS[a.role], a.command == "on") for a in relay_switches(trial)]
     start = -trial.cough.fog_s - trial.baseline_s
     origin = world.clock.now_s - start  # clock time of t = 0
     samples = int(np.floor(trial.record_s - start)) + 1
     rows: list[dict] = []
-    pending = list(switches)
-    for k in range(samples):
-        t = start + k
-        while pending and pending[0][0] <= t + 1e-9:
-            when, relay, on = pending.pop(0)
-            world.clock.advance(max(0.0, origin + when - world.clock.now_s))
-            world.set_relay(relay, on)
-        world.clock.advance(max(0.0, origin + t - world.clock.now_s))
-        stamp = world.clock.time_ns()
-        for sensor, reading in world.read_sensors().items():
-            rows.append({"session": session, "trial": trial.index, "sensor": sensor,
-                         "time": stamp, "t": round(t, 6), **reading})
-    for relay in RELAYS.values():  # whatever happens, the emulator ends with its relays off
-        world.set_relay(relay, False)
+    try:
+        for k in range(samples):
+            t = start + k
+            while pending and pending[0][0] <= t + 1e-9:
+                when, relay, on = pending.pop(0)
+                world.clock.advance(max(0.0, origin + when - world.clock.now_s))
+                world.set_relay(relay, on)
+            world.clock.advance(max(0.0, origin + t - world.clock.now_s))
+            stamp = world.clock.time_ns()
+            for sensor, reading in world.read_sensors().items():
+                rows.append({"session": session, "trial": trial.index, "sensor": sensor,
+                             "time": stamp, "t": round(t, 6), **reading})
+    finally:  # whatever happens, the emulator ends with its relays off
+        for relay in RELAYS.values():
+            world.set_relay(relay, False)
     frame = pd.DataFrame(rows, columns=["session", "trial", "sensor", "time", "t", *FIELDS])
     frame["time"] = pd.to_datetime(frame["time"], unit="ns", utc=True)
     frame["trial"] = frame["trial"].astype("int64")

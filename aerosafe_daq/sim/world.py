@@ -41,6 +41,8 @@ from .transport import DEFAULT_DIFFUSIVITY, Transport, build_transport, step_for
 COUGH_FLOW_M3_PER_S = 2.6e-3   # the emulator's compressor valve: 2.6 L/s
 FOG_OUTPUT_UG_PER_S = 1000.0   # aerosol the fog machine loads into the tube per second
 MOUTH_HEIGHT_M = 1.2
+RELAYS = {"cougher.fog": "fog", "cougher.compressor": "compressor"}
+"""The cough emulator's relays in the world, by device role."""
 GONE = 1e-9                    # a puff with less than this share left is dropped
 
 _CACHE: OrderedDict[tuple, Transport] = OrderedDict()
