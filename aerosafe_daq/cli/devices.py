@@ -10,12 +10,12 @@ from typing import Any
 import typer
 from rich.table import Table
 
-from ..clock import RealClock
 from ..devices.base import DeviceInfo, DeviceTimeoutError
-from ..devices.registry import DeviceContext, kind_of, open_device, profile_roles
+from ..devices.registry import DeviceContext, context_for, kind_of, open_device, profile_roles
 from ..errors import AerosafeError
 from ..protocol import load_profile, load_testbed
 from .common import console, reporting
+from .sim import DEFAULT_TESTBED
 
 app = typer.Typer(help="Find and check the lab's devices.", no_args_is_help=True)
 
@@ -54,7 +54,9 @@ def check(
     with reporting():
         bed = load_testbed(testbed) if testbed else None
         settings = load_profile(profile, bed)
-        context = _context(settings, bed)
+        if bed is None and any(e.driver == "sim" for _, e in profile_roles(settings)):
+            bed = load_testbed(DEFAULT_TESTBED)  # sim devices need a room to live in
+        context = context_for(settings, bed)
         sensor_ids = [s.id for s in bed.sensors] if bed else []
         results = [_check_one(role, entry, context, actuate)
                    for role, entry in profile_roles(settings, sensor_ids)]
@@ -70,17 +72,6 @@ def check(
         console.print(table)
     if not all(r["ok"] for r in results):
         raise typer.Exit(1)
-
-
-def _context(settings: Any, bed: Any) -> DeviceContext:
-    if settings.all_simulated or any(e.driver == "sim" for _, e in profile_roles(settings)):
-        if bed is None:
-            bed = load_testbed(Path("protocols/testbeds/chamber-3x3.yaml"))
-        from ..sim.world import World
-
-        world = World(bed)
-        return DeviceContext(clock=world.clock, world=world)
-    return DeviceContext(clock=RealClock())
 
 
 def _check_one(role: str, entry: Any, context: DeviceContext, actuate: bool) -> dict:

@@ -9,8 +9,7 @@ from pathlib import Path
 import typer
 
 from .. import __version__
-from ..clock import RealClock, SimClock
-from ..devices.registry import DeviceContext, open_device, profile_roles
+from ..devices.registry import context_for, open_device, profile_roles
 from ..protocol import load_protocol
 from .common import reporting
 
@@ -28,20 +27,14 @@ def run(
     with reporting():
         plan = load_protocol(protocol)
         profile, testbed = plan.profile, plan.testbed
-        simulated = profile.all_simulated
-        clock = SimClock() if simulated else RealClock()
-        world = None
         roles = profile_roles(profile, [s.id for s in testbed.sensors])
-        if any(entry.driver == "sim" for _, entry in roles):
-            from ..sim.world import World
-
-            world = World(testbed, clock=clock, seed=plan.seed)
+        context = context_for(profile, testbed, plan.seed)
+        clock, world = context.clock, context.world
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock.time_ns() / 1e9))
         session = out or Path("datasets") / f"{plan.name}-{stamp}"
         from ..orchestrator import Engine
         from ..recording import Recorder
 
-        context = DeviceContext(clock=clock, world=world)
         with contextlib.ExitStack() as stack:
             devices = {}
             for role, entry in roles:
@@ -56,7 +49,7 @@ def run(
                     "software": {"aerosafe-daq": __version__}}
             recorder = stack.enter_context(Recorder(session, meta=meta, clock=clock))
             engine = Engine(plan, devices, clock, recorder, world=world,
-                            confirm=_confirm(simulated), progress=print)
+                            confirm=_confirm(profile.all_simulated), progress=print)
             outcomes = engine.run()
     done = sum(o.status == "done" for o in outcomes)
     print(f"session {session}: {done} of {len(plan.trials)} trials done "

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from typing import Any
 
-from ..clock import Clock, RealClock
+from ..clock import Clock, RealClock, SimClock
 from .base import Device, DeviceError, Operator
 
 ENTRY_POINT_GROUP = "aerosafe_daq.drivers"
@@ -130,3 +130,17 @@ def profile_roles(profile: Any, sensor_ids: list[str] | None = None) -> list[tup
         if entry is not None:
             roles.append((role, entry))
     return roles
+
+
+def context_for(profile: Any, testbed: Any, seed: int = 0) -> DeviceContext:
+    """The context a profile's devices run in: virtual time when every device is simulated,
+    real time as soon as one is real; the simulated testbed when any device is ``sim``."""
+    clock: Clock = SimClock() if profile.all_simulated else RealClock()
+    world = None
+    if any(entry.driver == "sim" for _, entry in profile_roles(profile)):
+        from ..sim.world import World
+
+        if testbed is None:
+            raise DeviceError("sim devices need a testbed to simulate (none was given)")
+        world = World(testbed, clock=clock, seed=seed)
+    return DeviceContext(clock=clock, world=world)
