@@ -87,6 +87,9 @@ class World:
         """Watchdog limits set by the sim relays: a relay on longer is switched off."""
         self._relay_deadline: dict[str, float] = {}
         self.audio_listeners: list = []
+        self._changes = 0  # counts changes to the air between steps (puffs, configurations)
+        self._bins_key: tuple | None = None
+        self._bins: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._fog_since: float | None = None
         self._valve_since: float | None = None
         self._fog_charge_ug = 0.0
@@ -102,6 +105,7 @@ class World:
 
     # ---- configuration ---------------------------------------------------------------------
     def _configure(self) -> None:
+        self._changes += 1
         self.room = VoxelRoom(self.testbed, self.resolution_m, self.layout)
         positions = [self.testbed.sensor_position_m(s) for s in self.testbed.sensors]
         self._probe = self.room.probe(np.array(positions))
@@ -222,6 +226,7 @@ class World:
         cell, heading = self.agents["cougher"]
         mouth = mouth_position(self.testbed, cell, heading, self.mouth_height_m)
         column = puff_distribution(self.room, mouth, heading, puff)
+        self._changes += 1
         self.tracers = (column[:, None] if self.tracers.size == 0
                         else np.column_stack([self.tracers, column]))
         self.releases.append(Release(self.clock.now_s,
@@ -255,8 +260,16 @@ class World:
     # ---- what the sensors see --------------------------------------------------------------
     def bins_at_sensors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """True number (#/cm3), mass (ug/m3) and diameter sum per bin at every sensor,
-        background included; each of shape ``(sensors, N_BINS)``."""
+        background included; each of shape ``(sensors, N_BINS)``. Computed once per state of
+        the air: sensors read one by one in the same second share it."""
         self.sync()
+        key = (self._t, self._changes)
+        if self._bins_key == key:
+            return self._bins
+        self._bins_key, self._bins = key, self._bins_now()
+        return self._bins
+
+    def _bins_now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         unit = BACKGROUND.numbers_for_mass(1.0)  # particles in 1 ug of background aerosol
         per_m3 = unit * self.background_pm2_5 / float(unit[:3] @ BACKGROUND.particle_mass_ug[:3])
         count = len(self.sensor_ids)
