@@ -142,6 +142,8 @@ class Recorder:
         self.written = 0
         self.errors = 0
         self.last_error: str | None = None
+        self.cpu_s = 0.0
+        """CPU seconds the writer thread has used (updated at each flush)."""
         self._trial: int | None = None
         self._order: list[int] = []
         self._pm_rows: list[tuple] = []
@@ -198,9 +200,10 @@ class Recorder:
 
     @property
     def stats(self) -> dict[str, Any]:
-        """Counters: written, dropped, errors, queued, last_error."""
+        """Counters: written, dropped, errors, queued, last_error, cpu_s (writer thread)."""
         return {"written": self.written, "dropped": self._dropped, "errors": self.errors,
-                "queued": self._queue.qsize(), "last_error": self.last_error}
+                "queued": self._queue.qsize(), "last_error": self.last_error,
+                "cpu_s": self.cpu_s}
 
     def _offer(self, item: tuple) -> bool:
         if not self._finished:
@@ -312,10 +315,12 @@ class Recorder:
             if time.monotonic() >= next_flush:
                 self._safe(self._note_drops)
                 self._safe(self._mcap.flush)
+                self.cpu_s = time.thread_time()
                 next_flush = time.monotonic() + self.flush_interval_s
         self._safe(self._note_drops)
         self._safe(self._mcap.finish)
         self._safe(self._file.close)
+        self.cpu_s = time.thread_time()
 
     def _safe(self, fn) -> None:
         try:
