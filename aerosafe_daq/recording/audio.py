@@ -67,9 +67,11 @@ class TrialAudio:
     counts it in ``dropped_blocks``. It raises :class:`AudioExportError` only when a file
     cannot be opened or written, or when a block's samplerate or channel count differs from
     its file's; the file is then ended (what it holds is kept under its final name) and later
-    blocks of that trial and microphone are dropped. A trial ended here stays ended: its late
-    blocks are dropped rather than replacing the file. A new ``TrialAudio`` on the same folder
-    (a resumed session re-running a trial) replaces an existing file at the trial's end.
+    blocks of that trial and microphone are dropped. A trial ended here stays ended (its late
+    blocks are dropped, not written over its file) until :meth:`begin_trial` runs it again:
+    the new attempt's file then replaces the earlier one at its end, as an existing file is
+    replaced when a resumed session re-runs a trial (the last attempt is the trial's, as in
+    the tables).
 
     ``primary_mic`` is the microphone whose files get the plain name; by default the first one
     written.
@@ -81,7 +83,7 @@ class TrialAudio:
         self.dropped_blocks = 0
         self.last_error: str | None = None
         self.written: list[Path] = []
-        """Final paths of the files finished so far, in the order they were finished."""
+        """Final paths of the files finished so far, each once, in the order they were finished."""
         self._open: dict[tuple[int, str], _Open] = {}
         self._ended_trials: set[int] = set()
         self._ended_files: set[tuple[int, str]] = set()
@@ -117,6 +119,11 @@ class TrialAudio:
             self._end(key)
             raise AudioExportError(f"{mic} trial {trial}: cannot write {out.tmp}: {exc}; "
                                    "the file is ended with what it had") from exc
+
+    def begin_trial(self, trial: int) -> None:
+        """Accept blocks of ``trial`` again after it ended here (a new attempt of it)."""
+        self._ended_trials.discard(trial)
+        self._ended_files = {k for k in self._ended_files if k[0] != trial}
 
     def end_trial(self, trial: int) -> list[Path]:
         """Finish every open file of ``trial`` under its final name; returns their paths."""
@@ -169,6 +176,8 @@ class TrialAudio:
         finally:
             with contextlib.suppress(OSError):
                 out.tmp.unlink(missing_ok=True)
+        if out.path in self.written:  # a trial run again: its file was replaced
+            self.written.remove(out.path)
         self.written.append(out.path)
         return out.path
 
@@ -194,10 +203,11 @@ def export_audio(session_dir: str | Path,
     """Rebuild the session's FLAC files from ``(topic, trial, data)`` audio messages.
 
     ``data`` is an ``/audio/<mic>`` message as :func:`~.writer.encode_audio` wrote it; other
-    topics and messages with ``trial`` None are skipped. Give the messages in log-time order
-    (a trial's file is finished when a message of another trial comes). Every file that can be
-    is written; problems (a message that does not decode, a format change within a file, a
-    trial seen again after it ended) are raised together at the end as one
+    topics and messages with ``trial`` None are skipped. Give the messages in log-time order:
+    a trial's file is finished when a message of another trial comes, and a trial that comes
+    back later is a new attempt whose file replaces the earlier one. Every file that can be
+    is written; problems (a message that does not decode, a format change within a file) are
+    raised together at the end as one
     :class:`AudioExportError` whose ``paths`` are the files written. Returns those paths.
     """
     from .writer import decode_audio  # here, so that writer.py can import this module
@@ -213,6 +223,7 @@ def export_audio(session_dir: str | Path,
             if trial != current:
                 if current is not None:
                     audio.end_trial(current)
+                audio.begin_trial(trial)
                 current = trial
             try:
                 block = decode_audio(data)

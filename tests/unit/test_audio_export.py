@@ -166,7 +166,20 @@ def test_block_after_its_trial_ended_does_not_replace_the_file(tmp_path):
                                   np.concatenate(blocks))
 
 
-def test_a_rerun_trial_replaces_the_existing_file(tmp_path):
+def test_a_trial_begun_again_replaces_its_file_with_the_last_attempt(tmp_path):
+    last = _blocks(1, 70, 1, seed=2)[0]
+    with TrialAudio(tmp_path) as audio:
+        audio.write("mic", 3, _blocks(1, 100, 1, seed=1)[0], RATE)
+        audio.end_trial(3)
+        audio.write("mic", 4, _blocks(1, 100, 1, seed=3)[0], RATE)
+        audio.end_trial(4)
+        audio.begin_trial(3)
+        audio.write("mic", 3, last, RATE)
+    assert audio.dropped_blocks == 0
+    np.testing.assert_array_equal(_read(tmp_path / "audio" / "trial-0003.flac")[0], last)
+
+
+def test_a_resumed_session_rerunning_a_trial_replaces_its_file(tmp_path):
     with TrialAudio(tmp_path) as audio:
         audio.write("mic", 4, _blocks(1, 100, 1, seed=1)[0], RATE)
     rerun = _blocks(1, 60, 1, seed=2)[0]
@@ -229,6 +242,15 @@ def test_export_audio_from_messages_equals_the_direct_path(tmp_path):
         np.testing.assert_array_equal(rebuilt, expected)
     np.testing.assert_array_equal(_read(tmp_path / "rebuilt" / "audio" / "trial-0001.flac")[0],
                                   np.concatenate(blocks[5:]))
+
+
+def test_export_audio_keeps_the_last_attempt_of_a_trial_run_twice(tmp_path):
+    first, other, last = _blocks(3, 100, 1, seed=7)
+    messages = _messages([("mic", 2, first, RATE), ("mic", 3, other, RATE),
+                          ("mic", 2, last, RATE)])
+    paths = export_audio(tmp_path, messages)
+    assert sorted(p.name for p in paths) == ["trial-0002.flac", "trial-0003.flac"]
+    np.testing.assert_array_equal(_read(tmp_path / "audio" / "trial-0002.flac")[0], last)
 
 
 def test_export_audio_reports_problems_after_writing_what_it_can(tmp_path):
