@@ -1,17 +1,34 @@
-"""``aerosafe run PROTOCOL``: run a protocol's trials and record a session."""
+"""``aerosafe run PROTOCOL``: run a protocol's trials and record a session.
+
+``aerosafe run --resume SESSION`` carries on a session that crashed or was stopped, at the
+first trial its ledger does not show as done. Ctrl-C pauses and asks (resume, skip the trial,
+abort); SIGTERM ends the run with every relay off and the recording finished.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import json
+import signal
+import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import typer
 
 from .. import __version__
 from ..devices.registry import context_for, open_device, profile_roles
+from ..errors import AerosafeError
+from ..orchestrator.ledger import LEDGER_NAME, Ledger
 from ..protocol import load_protocol
-from .common import reporting
+from .common import ArgumentError, console, reporting
+
+CLOCKS = ("auto", "sim", "real")
+
+
+class RunTerminated(AerosafeError, RuntimeError):
+    """The process was asked to end (SIGTERM)."""
 
 
 def register(root: typer.Typer) -> None:
@@ -19,41 +36,183 @@ def register(root: typer.Typer) -> None:
 
 
 def run(
-    protocol: Path = typer.Argument(..., help="The protocol file."),
+    protocol: Path | None = typer.Argument(None, help="The protocol file (not with --resume)."),
+    devices: Path | None = typer.Option(None, "--devices", help="Device profile to use instead "
+                                        "of the protocol's."),
     out: Path | None = typer.Option(None, help="Session folder (default "
                                     "datasets/<protocol>-<UTC time>)."),
+    clock: str = typer.Option("auto", help="auto: virtual when every device is simulated, "
+                              "real otherwise; sim; real (run the sim at the lab's pace)."),
+    resume: Path | None = typer.Option(None, "--resume", help="Carry on this session at its "
+                                       "first unfinished trial."),
 ) -> None:
     """Run every trial of a protocol on its devices and record the session."""
     with reporting():
-        plan = load_protocol(protocol)
-        profile, testbed = plan.profile, plan.testbed
-        roles = profile_roles(profile, [s.id for s in testbed.sensors])
-        context = context_for(profile, testbed, plan.seed)
-        clock, world = context.clock, context.world
-        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock.time_ns() / 1e9))
-        session = out or Path("datasets") / f"{plan.name}-{stamp}"
-        from ..orchestrator import Engine
-        from ..recording import Recorder
+        if clock not in CLOCKS:
+            raise ArgumentError(f"--clock {clock!r}: use one of {', '.join(CLOCKS)}")
+        if resume is not None:
+            if protocol is not None or out is not None or devices is not None:
+                raise ArgumentError("--resume takes the session folder only: the protocol, "
+                                    "devices and clock are the session's own")
+            code = _run(*_resumed(resume), resume=True)
+        elif protocol is None:
+            raise ArgumentError("name a protocol file (or --resume SESSION)")
+        else:
+            plan = load_protocol(protocol, devices)
+            code = _run(plan, out, clock, {"protocol_file": str(protocol.resolve()),
+                                           "devices_file": str(devices.resolve())
+                                           if devices else None, "clock_mode": clock},
+                        resume=False)
+    if code:
+        raise typer.Exit(code)
 
-        with contextlib.ExitStack() as stack:
-            devices = {}
-            for role, entry in roles:
-                devices[role] = stack.enter_context(open_device(role, entry, context))
-            meta = {"protocol": plan.protocol.model_dump(mode="json"),
-                    "protocol_hash": plan.protocol_hash, "seed": plan.seed,
-                    "testbed": testbed.model_dump(mode="json"),
-                    "device_profile": profile.model_dump(mode="json"),
-                    "sensors": {r: d.describe().to_dict() for r, d in devices.items()
-                                if r.startswith("sensors.")},
-                    "realised_order": [t.index for t in plan.trials],
-                    "software": {"aerosafe-daq": __version__}}
-            recorder = stack.enter_context(Recorder(session, meta=meta, clock=clock))
-            engine = Engine(plan, devices, clock, recorder, world=world,
-                            confirm=_confirm(profile.all_simulated), progress=print)
-            outcomes = engine.run()
-    done = sum(o.status == "done" for o in outcomes)
+
+def _resumed(session: Path):
+    meta_path = session / "session.json"
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ArgumentError(f"{meta_path}: not a session to resume ({exc})") from None
+    if not (session / LEDGER_NAME).exists() or not meta.get("protocol_file"):
+        raise ArgumentError(f"{session}: this session has no ledger; it cannot be resumed")
+    plan = load_protocol(meta["protocol_file"], meta.get("devices_file"))
+    if plan.protocol_hash != meta.get("protocol_hash"):
+        raise ArgumentError(f"{meta['protocol_file']}: the protocol, its testbed or its device "
+                            "profile changed since the session started; resume needs them as "
+                            "they were (or start a new session)")
+    given = {k: meta.get(k) for k in ("protocol_file", "devices_file", "clock_mode")}
+    return plan, session, meta.get("clock_mode") or "auto", given
+
+
+def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) -> int:
+    from ..orchestrator import Engine, RunAborted
+    from ..recording import Recorder
+    from .display import grid_of
+
+    profile, testbed = plan.profile, plan.testbed
+    roles = profile_roles(profile, [s.id for s in testbed.sensors])
+    context = context_for(profile, testbed, plan.seed,
+                          real_time={"auto": None, "sim": False, "real": True}[clock_mode])
+    clock, world = context.clock, context.world
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock.time_ns() / 1e9))
+    session = out or Path("datasets") / f"{plan.name}-{stamp}"
+    if not resume and (session / LEDGER_NAME).exists():
+        raise ArgumentError(f"{session} already holds a session: resume it with "
+                            f"aerosafe run --resume {session}, or choose another --out")
+    session.mkdir(parents=True, exist_ok=True)
+    ledger = Ledger(session)
+    todo = ledger.state.unfinished([t.index for t in plan.trials])
+    if resume and not todo:
+        print(f"session {session}: every trial is already done; nothing to resume")
+        return 0
+    outcomes, stopped = [], None
+    with contextlib.ExitStack() as stack:
+        opened = {}
+        for role, entry in roles:
+            opened[role] = stack.enter_context(open_device(role, entry, context))
+        meta = {"protocol": plan.protocol.model_dump(mode="json"),
+                "protocol_hash": plan.protocol_hash, "seed": plan.seed, **given,
+                "testbed": testbed.model_dump(mode="json"),
+                "device_profile": profile.model_dump(mode="json"),
+                "sensors": {r: d.describe().to_dict() for r, d in opened.items()
+                            if r.startswith("sensors.")},
+                "realised_order": [t.index for t in plan.trials],
+                "software": {"aerosafe-daq": __version__}}
+        recorder = stack.enter_context(Recorder(session, meta=meta, clock=clock, resume=resume))
+        ledger.run(resume=resume, trials=todo)
+        limits = {role.partition(".")[2]: float(getattr(entry, "silent_limit", 10.0))
+                  for role, entry in roles if role.startswith("sensors.")}
+        engine = Engine(plan, opened, clock, recorder, world=world, ledger=ledger, only=todo,
+                        confirm=_confirm(profile.all_simulated), ask=_ask, progress=print,
+                        silent_limits=limits)
+        engine.status.update(protocol=plan.name, session=str(session))
+        if resume:
+            print(f"resuming {session}: {len(todo)} of {len(plan.trials)} trials to run "
+                  f"(trials {', '.join(str(i) for i in todo)})")
+        try:
+            with _signals(engine), _display(engine.status, grid_of(testbed)):
+                outcomes = engine.run()
+        except RunAborted as exc:
+            stopped = str(exc)
+        except (KeyboardInterrupt, RunTerminated) as exc:
+            stopped = "ended by SIGTERM" if isinstance(exc, RunTerminated) else "interrupted"
+    ran = {o.status for o in outcomes}
+    done = sum(ledger.state.status.get(t.index) == "done" for t in plan.trials)
     print(f"session {session}: {done} of {len(plan.trials)} trials done "
           f"(pm.parquet, events.parquet, trials.parquet, recording.mcap)")
+    for outcome in outcomes:
+        if outcome.status != "done":
+            print(f"  trial {outcome.index}: {outcome.status} ({outcome.note})")
+    if stopped:
+        print(f"run stopped: {stopped}\ncarry on with: aerosafe run --resume {session}",
+              file=sys.stderr)
+        return 1
+    if ran - {"done"}:
+        print(f"to run the unfinished trials again: aerosafe run --resume {session}")
+        return 1
+    print(f"next: aerosafe view {session}  or, in Python, aerosafe_daq.recording.Session"
+          f"('{session}')")
+    return 0
+
+
+@contextlib.contextmanager
+def _display(status, grid) -> Iterator[None]:
+    """The live panel on a terminal; elsewhere the engine's progress lines are the log."""
+    if not console.is_terminal:
+        yield
+        return
+    from .display import LiveDisplay
+
+    with LiveDisplay(status, console, grid=grid):
+        yield
+
+
+@contextlib.contextmanager
+def _signals(engine) -> Iterator[None]:
+    """Ctrl-C pauses the engine (a second one while paused interrupts); SIGTERM ends the run
+    with every relay off at once, before anything else runs."""
+    from ..devices import relay
+
+    def on_int(signum, frame):
+        if engine.status.phase == "paused":
+            raise KeyboardInterrupt
+        engine.request_pause()
+
+    def on_term(signum, frame):
+        relay.all_off()
+        raise RunTerminated("SIGTERM")
+
+    if not _main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, on_int), signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old[0])
+        signal.signal(signal.SIGTERM, old[1])
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def _ask(reason: str) -> str:
+    """The operator's answer at a pause; an unattended run (no terminal) stops."""
+    if not sys.stdin.isatty():
+        print(f"paused: {reason}; no operator at a terminal, so the run stops",
+              file=sys.stderr)
+        return "abort"
+    while True:
+        try:
+            answer = input(f"paused: {reason}. [r]esume, [s]kip trial, [a]bort? ").strip()
+        except EOFError:
+            return "abort"
+        for choice in ("resume", "skip", "abort"):
+            if answer and choice.startswith(answer.lower()):
+                return choice
 
 
 def _confirm(simulated: bool):
@@ -61,6 +220,6 @@ def _confirm(simulated: bool):
         return lambda message: print(f"prompt (simulated testbed, going on): {message}")
 
     def ask(message: str) -> None:
-        input(f"{message} ")  # the CLI, not a driver, asks the operator
+        input(f"{message} [Enter] ")  # the CLI, not a driver, asks the operator
 
     return ask

@@ -132,10 +132,20 @@ def profile_roles(profile: Any, sensor_ids: list[str] | None = None) -> list[tup
     return roles
 
 
-def context_for(profile: Any, testbed: Any, seed: int = 0) -> DeviceContext:
+def context_for(profile: Any, testbed: Any, seed: int = 0, *,
+                real_time: bool | None = None) -> DeviceContext:
     """The context a profile's devices run in: virtual time when every device is simulated,
-    real time as soon as one is real; the simulated testbed when any device is ``sim``."""
-    clock: Clock = SimClock() if profile.all_simulated else RealClock()
+    real time as soon as one is real; the simulated testbed when any device is ``sim``.
+
+    ``real_time`` overrides the choice: True runs an all-sim profile in real time (a rehearsal
+    at the lab's pace); False is refused when a device is real (it cannot run faster).
+    """
+    if real_time is False and not profile.all_simulated:
+        real = [role for role, entry in profile_roles(profile) if entry.driver != "sim"]
+        raise DeviceError(f"a simulated clock needs every device simulated; "
+                          f"{', '.join(real)} {'is' if len(real) == 1 else 'are'} real")
+    simulated = profile.all_simulated if real_time is None else not real_time
+    clock: Clock = SimClock() if simulated else RealClock()
     world = None
     if any(entry.driver == "sim" for _, entry in profile_roles(profile)):
         from ..sim.world import World

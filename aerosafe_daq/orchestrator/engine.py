@@ -2,35 +2,64 @@
 
 Per trial: rovers to their cells and headings, AC and purifier set, the baseline, the cough
 sequence on the relays (fog for the fog time, then the compressor valve for the cough's
-duration, ``count`` times at ``interval``), the record, then the settle rule. One scheduler
-loop on the clock takes every sensor's reading once a second and switches the relays at
-their scheduled times; with the simulated testbed the clock is virtual and the loop runs as
-fast as the physics. Whatever happens, every relay is off when :meth:`Engine.run` returns
-or raises.
+duration, ``count`` times at ``interval``), the record, then the settle rule. Sensors are read
+once a second by :class:`~.acquisition.Acquisition` (a thread per sensor in real time; on the
+simulated clock the engine reads them at each virtual second, so the run goes as fast as the
+physics); the microphone streams into the recorder from its own callback.
 
-Not here yet (the rest of the engine issue): interlocks (a silent sensor pausing the run, a
-rover that does not arrive), Ctrl-C handling, the ledger and ``--resume``, a sensor loop per
-sensor in real time, the live display.
+What ends a trial early, and what happens then (``docs/running.md``):
+
+- a rover that does not arrive, or a purifier or AC that refuses its setting: the trial is
+  ``aborted``, relays off, and the run goes on with the next trial;
+- a sensor silent for longer than its ``silent_limit``: relays off, the trial is marked and the
+  run pauses; the operator answers resume, skip (the trial ends ``skipped``) or abort (the run
+  stops; ``--resume`` carries on later);
+- :meth:`Engine.request_pause` (the CLI's Ctrl-C): the same pause and question;
+- a relay that fails, or any other exception, SIGTERM included: every relay off, the trial
+  ends ``interrupted`` or ``aborted``, and the error goes up to the caller.
+
+Whatever happens every relay is off when :meth:`Engine.run` returns or raises, and the
+ledger says which trials ended how, so ``aerosafe run --resume`` runs the rest.
 """
 
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ..devices.base import Device, DeviceError
+from ..devices.base import DeviceError, PmSample
 from ..errors import AerosafeError
-from ..protocol.plan import RELAY_ROLES, Plan, Prompt, Trial, relay_switches, timeline
+from ..protocol.estimate import estimate
+from ..protocol.plan import RELAY_ROLES, Plan, Prompt, Trial, relay_switches
+from .acquisition import SAMPLE_PERIOD_S, Acquisition
+from .ledger import Ledger
+from .status import RunStatus
 
-SAMPLE_PERIOD_S = 1.0
+SETUP_ROLES = ("cougher.rover", "purifier.rover", "purifier.fan", "ac")
+ANSWERS = ("resume", "skip", "abort")
+STALE_S = 2.5
+"""A sensor without a reading for this long shows as silent on the live display."""
+SPIN_S = 0.002
+"""In real time, the last part of a wait before a relay edge is spent polling the clock."""
 
 
 class EngineError(AerosafeError, RuntimeError):
     """The run could not go on; the message names the trial and the device."""
+
+
+class RunAborted(EngineError):
+    """The run stopped early on the operator's (or an unattended run's) answer to a pause."""
+
+
+class _TrialEnd(Exception):
+    def __init__(self, status: str, note: str):
+        super().__init__(note)
+        self.status, self.note = status, note
 
 
 @dataclass
@@ -38,53 +67,139 @@ class TrialOutcome:
     index: int
     status: str
     settle_s: float = 0.0
+    note: str = ""
 
 
 @dataclass
 class Engine:
     plan: Plan
-    devices: dict[str, Device]
+    devices: dict[str, Any]
     clock: Any
     recorder: Any
     confirm: Callable[[str], None] = field(default=lambda message: None)
-    """Asks the operator (prompts); the sim run passes one that only records."""
+    """Asks the operator at a protocol's prompt; the sim run passes one that only records."""
+    ask: Callable[[str], str] = field(default=lambda reason: "abort")
+    """Asks the operator at a pause: returns one of :data:`ANSWERS`. Unattended: abort."""
     progress: Callable[[str], None] = field(default=lambda line: None)
     world: Any = None
     """The simulated testbed, when there is one: what the operator changes by hand on the real
     testbed (furniture layout, where the AC stands) is applied to it here."""
+    ledger: Ledger | None = None
+    status: RunStatus = field(default_factory=RunStatus)
+    virtual: bool | None = None
+    """True on the simulated clock; by default, whether the clock has ``advance`` and no
+    real-time ``time_ns`` (any SimClock)."""
+    silent_limits: dict[str, float] = field(default_factory=dict)
+    """Per sensor id, seconds without a reading before the run pauses (default 10 s)."""
+    only: list[int] | None = None
+    """Trial indexes to run (a resumed session); ``None``: all of them."""
+
+    def __post_init__(self) -> None:
+        if self.virtual is None:
+            self.virtual = type(self.clock).__name__ == "SimClock"
+        self._pause_asked = False
+        self._sampling = False
+        self._next_tick = 0.0
+        self._origin = 0.0
+        self._notes: list[str] = []
+        self._estimates = {t.index: t.max_s for t in estimate(self.plan).trials}
+
+    # ---- the run ---------------------------------------------------------------------------
+    def request_pause(self) -> None:
+        """Pause at the next moment the engine looks (safe to call from a signal handler)."""
+        self._pause_asked = True
 
     def run(self) -> list[TrialOutcome]:
         """Every step of the plan in order; relays are off however it ends."""
-        outcomes = []
+        todo = set(self.only if self.only is not None else [t.index for t in self.plan.trials])
+        sensors = {role.partition(".")[2]: d for role, d in self.devices.items()
+                   if role.startswith("sensors.")}
+        self._acq = Acquisition(sensors, self.clock, threaded=not self.virtual,
+                                silent_limits=self.silent_limits, on_sample=self._on_sample,
+                                on_error=self._on_sensor_error)
+        self.status.update(trials_total=len(self.plan.trials), virtual=self.virtual,
+                           trials_done=len(self.plan.trials) - len(todo), now_s=self.clock.now_s)
+        self._began, self._eta_rest = self.clock.now_s, 0.0
+        self._update_eta(todo)
+        outcomes: list[TrialOutcome] = []
+        mic = self.devices.get("microphone")
         try:
+            self._acq.start()
+            if mic is not None:
+                mic.start(lambda block: self.recorder.audio("array", block, mic.samplerate))
             for step in self.plan.steps:
                 if isinstance(step, Prompt):
-                    self.recorder.event("engine", "prompt", step.text)
-                    self.confirm(step.text)
+                    if step.before_trial in todo or (step.before_trial >= len(self.plan.trials)
+                                                     and outcomes):
+                        self._prompt(step)
                     continue
-                outcomes.append(self._trial(step))
+                if step.index not in todo:
+                    continue
+                outcome = self._trial(step)
+                outcomes.append(outcome)
+                todo.discard(step.index)
+                self.status.update(trial=None, trials_done=self.status.trials_done + 1)
+                self._update_eta(todo)
         finally:
             self._relays_off()
+            if mic is not None:
+                with contextlib.suppress(DeviceError):
+                    mic.stop()
+            self._acq.stop()
+            self.status.update(phase="done", trial=None, phase_ends_s=None)
         return outcomes
+
+    def _prompt(self, step: Prompt) -> None:
+        self.status.update(phase="prompt", phase_ends_s=None, message=step.text)
+        self.recorder.event("engine", "prompt", step.text)
+        self.confirm(step.text)
 
     # ---- one trial -------------------------------------------------------------------------
     def _trial(self, trial: Trial) -> TrialOutcome:
         total = len(self.plan.trials)
-        self.progress(f"trial {trial.index + 1}/{total}: cough at {list(trial.cough_cell)} "
-                      f"{trial.orientation}, AC {trial.ac.label()}, "
-                      f"purifier {trial.purifier.label()}")
+        description = (f"cough at {list(trial.cough_cell)} {trial.orientation}, AC "
+                       f"{trial.ac.label()}, purifier {trial.purifier.label()}")
+        self.progress(f"trial {trial.index + 1}/{total}: {description}")
+        self.status.update(trial=trial.index, description=description, phase="setup",
+                           phase_ends_s=None)
+        if self.ledger is not None:
+            self.ledger.trial_start(trial.index)
         self.recorder.begin_trial(trial)
+        self._acq.begin_trial()
+        self._began = self.clock.now_s
+        self._eta_rest -= self._estimates.get(trial.index, 0.0)
+        self._notes = []
+        settle_s, status = 0.0, "done"
         try:
             self._set_up(trial)
             baseline = self._record(trial)
             settle_s = self._settle(trial, baseline)
-        except DeviceError as exc:
+        except _TrialEnd as end:
             self._relays_off()
-            self.recorder.event("engine", "abort", str(exc), trial=trial.index)
-            self.recorder.end_trial(trial.index, "aborted")
+            status = end.status
+            self.recorder.event("engine", status, end.note, trial=trial.index)
+            self.progress(f"trial {trial.index + 1}/{total} {status}: {end.note}")
+            self.status.update(message=f"trial {trial.index + 1} {status}: {end.note}")
+        except RunAborted as exc:
+            self._end(trial, "aborted", str(exc))
+            raise
+        except DeviceError as exc:
+            self._end(trial, "aborted", str(exc))
             raise EngineError(f"trial {trial.index}: {exc}") from exc
-        self.recorder.end_trial(trial.index, "done")
-        return TrialOutcome(trial.index, "done", settle_s)
+        except BaseException as exc:  # SIGTERM, Ctrl-C twice, a bug: end the trial, go up
+            self._end(trial, "interrupted", f"{type(exc).__name__}: {exc}".rstrip(": "))
+            raise
+        note = "; ".join(self._notes)
+        self._end(trial, status, note)
+        return TrialOutcome(trial.index, status, settle_s, note)
+
+    def _end(self, trial: Trial, status: str, note: str) -> None:
+        self._relays_off()
+        self._sampling = False
+        note = "; ".join([*self._notes, note] if note not in self._notes else self._notes)
+        self.recorder.end_trial(trial.index, status, conditions={"note": note} if note else None)
+        if self.ledger is not None:
+            self.ledger.trial_end(trial.index, status, note)
 
     def _device(self, role: str) -> Any:
         device = self.devices.get(role)
@@ -98,84 +213,188 @@ class Engine:
                 self.world.set_layout(trial.layout)
             if trial.ac.location and self.world.ac.location != trial.ac.location:
                 self.world.set_ac(self.world.ac.power, self.world.ac.fan, trial.ac.location)
-        for action in timeline(trial):
-            if action.t_s is not None:
-                continue
-            if action.role == "cougher.rover":
-                pose = self._device(action.role).goto(trial.cough_cell, trial.orientation)
-                self.recorder.pose("cougher", pose)
-            elif action.role == "purifier.rover":
-                pose = self._device(action.role).goto(trial.purifier.cell, "N")
-                self.recorder.pose("purifier", pose)
-            elif action.role == "purifier.fan" and "purifier.fan" in self.devices:
-                self._device(action.role).set(trial.purifier.power, trial.purifier.fan)
-            elif action.role == "ac" and "ac" in self.devices:
-                self._device("ac").set(trial.ac.power, trial.ac.fan)
-            else:
-                continue
-            self.recorder.event(action.role, action.command, action.detail, trial=trial.index)
+        purifier = trial.purifier
+        steps: list[tuple[str, str, Callable[[], Any]]] = [
+            ("cougher.rover", f"cell {list(trial.cough_cell)} heading {trial.orientation}",
+             lambda: self._goto("cougher", trial.cough_cell, trial.orientation))]
+        if purifier.power and not purifier.policy:
+            steps.append(("purifier.rover", f"cell {list(purifier.cell)}",
+                          lambda: self._goto("purifier", purifier.cell, "N")))
+        if "purifier.fan" in self.devices:
+            steps.append(("purifier.fan", f"on, fan {purifier.fan}" if purifier.power else "off",
+                          lambda: self._device("purifier.fan").set(purifier.power, purifier.fan)))
+        if "ac" in self.devices:
+            steps.append(("ac", trial.ac.label(),
+                          lambda: self._device("ac").set(trial.ac.power, trial.ac.fan)))
+        for role, detail, act in steps:
+            command = "goto" if role.endswith("rover") else "set"
+            self.recorder.event(role, command, detail, trial=trial.index)
+            try:
+                act()
+            except DeviceError as exc:
+                self.recorder.event(role, "error", str(exc), trial=trial.index)
+                raise _TrialEnd("aborted", str(exc)) from exc
+            self.recorder.event(role, "ack", detail, trial=trial.index)
+            self._check(trial)
 
-    def _sensors(self) -> dict[str, Any]:
-        return {role.partition(".")[2]: d for role, d in self.devices.items()
-                if role.startswith("sensors.")}
+    def _goto(self, agent: str, cell: tuple[int, int], heading: str) -> None:
+        pose = self._device(f"{agent}.rover").goto(cell, heading)
+        self.recorder.pose(agent, pose)
 
-    def _sample(self, sensors: dict[str, Any], into: dict[str, list[float]] | None) -> None:
-        for sensor_id, device in sensors.items():
-            sample = device.read()
-            if sample is None:
-                continue
-            self.recorder.pm(sensor_id, sample)
-            if into is not None:
-                into.setdefault(sensor_id, []).append(sample.pm2_5)
-
+    # ---- baseline, cough sequence, record ----------------------------------------------------
     def _record(self, trial: Trial) -> dict[str, float]:
         """Baseline, cough sequence and record; the baseline PM2.5 median per sensor."""
-        sensors = self._sensors()
         start = -trial.cough.fog_s - trial.baseline_s
-        origin = self.clock.now_s - start  # clock time of t = 0, the first cough
-        switches = [(a.t_s, a.role, a.command == "on", a.detail) for a in relay_switches(trial)]
-        baseline: dict[str, list[float]] = {}
-        t = start
-        while t <= trial.record_s + 1e-9:
-            while switches and switches[0][0] <= t + 1e-9:
-                when, role, on, detail = switches.pop(0)
-                self._until(origin + when)
-                self._device(role).set(on)
-                self.recorder.event(role, "on" if on else "off", detail, trial=trial.index)
-                if role == "cougher.compressor" and on:
-                    self.recorder.mark_cough(number=int(detail.split()[1].split("/")[0]))
-            self._until(origin + t)
-            self._sample(sensors, baseline if t < -trial.cough.fog_s else None)
-            t += SAMPLE_PERIOD_S
-        return {k: float(np.median(v)) for k, v in baseline.items() if v}
+        self._origin = self.clock.now_s - start  # clock time of t = 0, the first cough
+        self._start_sampling(self._origin + start)
+        fog_at = -trial.cough.fog_s
+        self._phase("baseline", fog_at)
+        for action in relay_switches(trial):
+            self._advance(self._origin + action.t_s, trial, precise=True)
+            if self.status.phase != "cough":
+                self._phase("cough", trial.cough.span_s)
+            self._switch(trial, action, self._origin + action.t_s)
+        self._phase("record", trial.record_s)
+        self._advance(self._origin + trial.record_s, trial)
+        baseline = {}
+        for sensor in self._acq.sensors:
+            values = self._acq.readings(sensor, until_s=self._origin + fog_at)
+            if values:
+                baseline[sensor] = float(np.median(values))
+        return baseline
+
+    def _switch(self, trial: Trial, action: Any, scheduled_s: float) -> None:
+        on = action.command == "on"
+        sent = self.clock.monotonic_ns()
+        self._device(action.role).set(on)
+        value = {"detail": action.detail,
+                 "scheduled_ns": self.recorder.epoch_ns(round(scheduled_s * 1e9)),
+                 "sent_ns": self.recorder.epoch_ns(sent)}
+        self.recorder.event(action.role, action.command, value, trial=trial.index)
+        if action.role == "cougher.compressor" and on:
+            self.recorder.mark_cough(host_ns=sent,
+                                     number=int(action.detail.split()[1].split("/")[0]))
 
     def _settle(self, trial: Trial, baseline: dict[str, float]) -> float:
         """Sample on until every sensor is back within the band for the hold, or timeout."""
         rule = trial.settle
         if rule.until == "none" or not baseline:
             return 0.0
-        sensors = self._sensors()
         began = self.clock.now_s
+        self._phase("settle", rule.timeout_s, relative_to=began)
         calm_since: float | None = None
-        while self.clock.now_s - began < rule.timeout_s:
-            self._until(self.clock.now_s + SAMPLE_PERIOD_S)
-            latest: dict[str, list[float]] = {}
-            self._sample(sensors, latest)
-            inside = all(abs(values[-1] - baseline.get(sensor_id, values[-1])) <= rule.within_ug_m3
-                         for sensor_id, values in latest.items())
+        while self.clock.now_s - began < rule.timeout_s - 1e-9:
+            self._advance(self.clock.now_s + SAMPLE_PERIOD_S, trial)
+            latest = self._acq.latest()
+            inside = all(abs(value - baseline.get(sensor, value)) <= rule.within_ug_m3
+                         for sensor, value in latest.items())
             now = self.clock.now_s
             calm_since = (calm_since if calm_since is not None else now) if inside else None
             if calm_since is not None and now - calm_since >= rule.hold_s:
-                self.recorder.event("engine", "settled", f"{now - began:.0f} s", trial=trial.index)
+                self.recorder.event("engine", "settled", f"{now - began:.0f} s",
+                                    trial=trial.index)
                 return now - began
         self.recorder.event("engine", "settle timeout", f"{rule.timeout_s:g} s",
                             trial=trial.index)
+        self._notes.append(f"settle timed out after {rule.timeout_s:g} s")
         return rule.timeout_s
 
-    def _until(self, when_s: float) -> None:
-        wait = when_s - self.clock.now_s
-        if wait > 0:
-            self.clock.sleep(wait)
+    # ---- time, sampling and interlocks -------------------------------------------------------
+    def _phase(self, name: str, until_s: float, relative_to: float | None = None) -> None:
+        base = self._origin if relative_to is None else relative_to
+        self.status.update(phase=name, phase_ends_s=base + until_s, now_s=self.clock.now_s)
+
+    def _start_sampling(self, first_tick_s: float) -> None:
+        self._sampling = True
+        self._next_tick = first_tick_s
+        if self.virtual:  # virtual time stood still for the sensors during the setup
+            self._acq.forgive()
+
+    def _advance(self, when_s: float, trial: Trial, *, precise: bool = False) -> None:
+        """Wait until ``when_s`` on the clock, sampling (virtual clock) and watching the
+        interlocks on the way. A pause moves ``when_s`` on by its length."""
+        while True:
+            when_s += self._check(trial)
+            now = self.clock.now_s
+            if now >= when_s - 1e-9:
+                return
+            if self.virtual:
+                if self._sampling and self._next_tick <= now + 1e-9:
+                    self._acq.poll()
+                    self._next_tick += SAMPLE_PERIOD_S
+                    continue
+                step = when_s - now
+                if self._sampling:
+                    step = min(step, self._next_tick - now)
+                self.clock.sleep(step)
+            else:
+                wait = when_s - now
+                if wait > 0.2:
+                    self.clock.sleep(0.2 if not precise or wait > 0.2 + SPIN_S else wait - SPIN_S)
+                elif precise and wait > SPIN_S:
+                    self.clock.sleep(wait - SPIN_S)
+                elif precise:
+                    time.sleep(0)  # the last SPIN_S: poll the clock
+                else:
+                    self.clock.sleep(wait)
+            now = self.clock.now_s
+            left = max(0.0, self._estimates.get(trial.index, 0.0) - (now - self._began))
+            stale = ({s: now - st.last_seen_s for s, st in self._acq.sensors.items()
+                      if now - st.last_seen_s > STALE_S} if self._sampling else {})
+            self.status.update(now_s=now, eta_s=self._eta_rest + left, stale=stale)
+
+    def _check(self, trial: Trial) -> float:
+        """Act on a pause request or a silent sensor; the seconds the run stood paused."""
+        if self._pause_asked:
+            self._pause_asked = False
+            return self._pause(trial, "paused by the operator")
+        if self._sampling:
+            silent = self._acq.silent()
+            if silent:
+                sensor, seconds, error = silent[0]
+                why = f"sensor {sensor} silent for {seconds:.0f} s" + (f" ({error})"
+                                                                       if error else "")
+                self.recorder.event("engine", "interlock", why, trial=trial.index)
+                return self._pause(trial, why)
+        return 0.0
+
+    def _pause(self, trial: Trial, reason: str) -> float:
+        began = self.clock.now_s
+        self._relays_off()
+        self._notes.append(reason)
+        self.recorder.event("engine", "paused", reason, trial=trial.index)
+        phase = self.status.phase
+        self.status.update(phase="paused", message=reason)
+        answer = self.ask(reason)
+        if answer not in ANSWERS:
+            answer = "abort"
+        self.recorder.event("engine", "pause answer", answer, trial=trial.index)
+        self.status.update(phase=phase)
+        if answer == "abort":
+            raise RunAborted(f"trial {trial.index}: {reason}; the run was stopped")
+        if answer == "skip":
+            raise _TrialEnd("skipped", reason)
+        paused = self.clock.now_s - began
+        silent = [sensor for sensor, _, _ in self._acq.silent()]
+        self._acq.forgive()
+        for sensor in silent:  # the operator goes on without it for this trial
+            self._acq.excuse(sensor)
+        self._origin += paused
+        self._next_tick += paused
+        return paused
+
+    def _on_sample(self, sensor: str, sample: PmSample) -> None:
+        self.recorder.pm(sensor, sample)
+        self.status.reading(sensor, sample.pm2_5)
+
+    def _on_sensor_error(self, sensor: str, message: str | None) -> None:
+        self.recorder.event(f"sensors.{sensor}", "error" if message else "back", message)
+        if message:
+            self.status.update(message=f"{sensor}: {message}")
+
+    def _update_eta(self, todo: set[int]) -> None:
+        self._eta_rest = sum(self._estimates.get(i, 0.0) for i in todo)
+        self.status.update(eta_s=self._eta_rest)
 
     def _relays_off(self) -> None:
         for role in RELAY_ROLES:

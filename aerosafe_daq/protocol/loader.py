@@ -46,10 +46,16 @@ def load_profile(path: str | Path, testbed: Testbed | None = None,
     return profile
 
 
-def load_protocol(path: str | Path) -> Plan:
-    """Read, check and expand a protocol file into a Plan."""
+def load_protocol(path: str | Path, devices: str | Path | None = None) -> Plan:
+    """Read, check and expand a protocol file into a Plan.
+
+    ``devices`` is a device profile to use instead of the one the protocol names (``aerosafe
+    run --devices``); a relative path is taken from the current directory.
+    """
     path = Path(path)
     source = _mapping(read_yaml(path, str(path)), "a protocol")
+    if devices is not None:
+        source.data["devices"] = str(Path(devices).resolve())
     protocol, problems = validate(Protocol, source)
     entries: list[tuple[int, Any]] | None = None
     if protocol is None:  # still check what can be checked, so all problems come at once

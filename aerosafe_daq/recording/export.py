@@ -33,7 +33,8 @@ TRIALS_TABLE = pa.schema([
     ("ac_power", pa.bool_()), ("ac_fan", pa.string()), ("purifier_row", pa.int64()),
     ("purifier_col", pa.int64()), ("purifier_fan", pa.int64()), ("purifier_policy", pa.bool_()),
     ("cough_count", pa.int64()), ("repeat", pa.int64()), ("status", pa.string()),
-    ("start", _TS), ("cough_time", _TS), ("end", _TS)])
+    ("start", _TS), ("cough_time", _TS), ("end", _TS), ("attempts", pa.int64()),
+    ("note", pa.string())])
 SESSION_KEYS = ("schema_version", "session", "protocol", "protocol_hash", "testbed",
                 "device_profile", "sensors", "software", "host", "operator", "start", "end",
                 "seed", "order")
@@ -62,16 +63,20 @@ def build_tables(session: str, pm_rows: list[tuple], event_rows: list[tuple], *,
     ``pm_rows``: ``(sensor, trial, log_ns, values)``; ``event_rows``: ``(log_ns, trial,
     source, kind, value)``. Trials come from the ``engine`` events ``trial_start`` (its value
     is ``Trial.to_dict()``), ``cough`` (the first is ``t = 0``) and ``trial_end``; a trial with
-    no end gets ``open_status``. Samples outside any trial stay in the MCAP only.
+    no end gets ``open_status``. A trial that started more than once (a resumed session runs
+    a cut-short trial again) is its last attempt: its row and its pm samples are those of the
+    last ``trial_start`` on (the earlier attempts stay in events and the MCAP). Samples outside
+    any trial stay in the MCAP only.
     """
     trials: dict[int, dict[str, Any]] = {}
     for log, trial, source, kind, value in sorted(event_rows, key=lambda r: r[0]):
         if source != "engine" or trial is None:
             continue
         if kind == "trial_start":
+            attempts = trials[trial]["attempts"] + 1 if trial in trials else 1
             trials[trial] = {"trial": trial, **_trial_conditions(value or {}),
                              "status": open_status, "start": log, "cough_time": None,
-                             "end": None}
+                             "end": None, "attempts": attempts, "note": None}
         elif trial in trials and kind == "cough" and trials[trial]["cough_time"] is None:
             trials[trial]["cough_time"] = log
         elif trial in trials and kind == "trial_end":
@@ -79,7 +84,8 @@ def build_tables(session: str, pm_rows: list[tuple], event_rows: list[tuple], *,
             extra = {k: v for k, v in (value.get("conditions") or {}).items()
                      if k in TRIALS_TABLE.names}
             trials[trial].update(extra, end=log, status=value.get("status", "done"))
-    rows = [r for r in pm_rows if r[1] is not None]
+    began = {k: v["start"] for k, v in trials.items() if v["attempts"] > 1}
+    rows = [r for r in pm_rows if r[1] is not None and r[2] >= began.get(r[1], r[2])]
     cough = {k: v["cough_time"] for k, v in trials.items()}
     pm_cols: dict[str, list] = {
         "session": [session] * len(rows), "trial": [r[1] for r in rows],

@@ -88,7 +88,9 @@ def _torn_name(path: Path) -> Path:
     return torn
 
 
-class _Rows:
+class Rows:
+    """The pm and events table rows of MCAP messages, as the recorder keeps them."""
+
     def __init__(self) -> None:
         self.pm: list[tuple] = []
         self.events: list[tuple] = []
@@ -128,7 +130,7 @@ def recover(session_dir: str | Path) -> RecoverySummary:
         raise SalvageError(f"{path}: not an MCAP file (starts with {head[:8]!r}); "
                            "nothing to recover")
     summary = RecoverySummary(path=path)
-    rows = _Rows()
+    rows = Rows()
     if _finished(path):
         for _schema, channel, msg in _linear(path, summary):
             _count(summary, channel.topic, msg.log_time)
@@ -144,13 +146,48 @@ def recover(session_dir: str | Path) -> RecoverySummary:
     return summary
 
 
+PREVIOUS_NAME = ".recording.mcap.prev"
+"""Where a resumed session's earlier recording waits while it is copied into the new one."""
+
+
+def previous_recording(session_dir: str | Path) -> Path | None:
+    """Set a session's recording aside for a resumed run to copy: ``.recording.mcap.prev``.
+
+    A torn recording is recovered first. If a set-aside recording is already there, an
+    earlier resume died while copying it: it is still whole, and the partial copy in
+    ``recording.mcap`` is dropped. ``None`` when the session has no recording yet.
+    """
+    folder = Path(session_dir)
+    path, prev = folder / MCAP_NAME, folder / PREVIOUS_NAME
+    if prev.exists():
+        path.unlink(missing_ok=True)
+        return prev
+    if not path.exists() or path.stat().st_size == 0:
+        path.unlink(missing_ok=True)
+        return None
+    if not _finished(path):
+        recover(folder)
+    os.replace(path, prev)
+    return prev
+
+
+def messages_of(path: Path) -> Iterator[tuple[str, int, int, bytes]]:
+    """``(topic, log_time, publish_time, data)`` of every message of a finished MCAP."""
+    summary = RecoverySummary(path=path)
+    for _schema, channel, msg in _linear(path, summary):
+        yield channel.topic, msg.log_time, msg.publish_time, msg.data
+    if summary.tear:
+        raise SalvageError(f"{path}: unreadable past byte {summary.bytes_read} "
+                           f"({summary.tear})")
+
+
 def _count(summary: RecoverySummary, topic: str, log_ns: int) -> None:
     summary.messages[topic] = summary.messages.get(topic, 0) + 1
     if summary.last_log_time_ns is None or log_ns > summary.last_log_time_ns:
         summary.last_log_time_ns = log_ns
 
 
-def _rewrite(path: Path, summary: RecoverySummary, rows: _Rows) -> None:
+def _rewrite(path: Path, summary: RecoverySummary, rows: Rows) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}

@@ -18,6 +18,7 @@ on PCM. ``log_time`` is session epoch ns (one wall/monotonic anchor taken at sta
 from __future__ import annotations
 
 import json
+import os
 import queue
 import threading
 import time
@@ -30,6 +31,7 @@ from mcap.writer import CompressionType, Writer
 from ..clock import Clock, RealClock
 from ..devices.base import PM_FIELDS, AudioBlock, PmSample, Pose
 from ..errors import AerosafeError
+from .audio import TrialAudio
 from .export import (
     EVENTS_NAME,
     MCAP_NAME,
@@ -42,6 +44,7 @@ from .export import (
     write_json_atomic,
     write_table_atomic,
 )
+from .salvage import Rows, messages_of, previous_recording
 
 AUDIO_ENCODING = "x-aerosafe-pcm"
 """Message encoding of ``/audio/<mic>``: u32 LE header length, JSON header, int16 LE PCM."""
@@ -124,10 +127,12 @@ class Recorder:
     def __init__(self, session_dir: str | Path, *, meta: dict[str, Any] | None = None,
                  session_id: str | None = None, clock: Clock | None = None,
                  queue_size: int = 20000, flush_interval_s: float = 0.5,
-                 chunk_size_bytes: int = 1 << 20, control_timeout_s: float = 10.0):
+                 chunk_size_bytes: int = 1 << 20, control_timeout_s: float = 10.0,
+                 resume: bool = False):
         self.dir = Path(session_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.path = self.dir / MCAP_NAME
+        previous = previous_recording(self.dir) if resume else None
         if self.path.exists():
             raise RecordingError(f"{self.path} already exists: recover it or use a new session")
         self.session_id = session_id or self.dir.name
@@ -153,17 +158,51 @@ class Recorder:
         self._mcap = Writer(self._file, chunk_size=chunk_size_bytes,
                             compression=CompressionType.LZ4)
         self._mcap.start(profile="", library="aerosafe_daq")
+        self._audio = TrialAudio(self.dir)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
+        if previous is not None:
+            self._carry_over(previous)
         self._mcap.flush()
         start_ns = self.now_ns()
         self.meta = session_meta(self.session_id, meta or {}, start_ns=start_ns,
                                  anchor_offset_ns=self.offset_ns)
+        if resume:
+            self.meta = self._resumed_meta(start_ns)
         write_json_atomic(self.meta, self.dir / SESSION_NAME)
         self._thread = threading.Thread(target=self._run, name=f"recorder-{self.session_id}",
                                         daemon=True)
         self._thread.start()
+
+    def _carry_over(self, previous: Path) -> None:
+        """Copy a resumed session's earlier recording into the new file, then drop it."""
+        rows = Rows()
+        for topic, log_ns, publish_ns, data in messages_of(previous):
+            kind = _kind_of(topic)
+            if kind is None:
+                continue  # not a topic this recorder writes
+            self._add(kind, topic, log_ns, publish_ns, data)
+            rows.add(topic, log_ns, data)
+        self._pm_rows, self._event_rows = rows.pm, rows.events
+        self._mcap.flush()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        previous.unlink()
+
+    def _resumed_meta(self, start_ns: int) -> dict[str, Any]:
+        """session.json of a resumed session: its first run's, with this run appended."""
+        try:
+            first = json.loads((self.dir / SESSION_NAME).read_text())
+        except (OSError, ValueError):
+            return self.meta
+        self._order = list(first.get("order") or [])
+        runs = list(first.get("runs") or [{"start": first.get("start"),
+                                           "clock": first.get("clock")}])
+        runs.append({"start": self.meta["start"], "start_ns": start_ns,
+                     "clock": self.meta.get("clock"), "resume": True})
+        return session_meta(self.session_id, {**first, "runs": runs, "end": None,
+                                              "software": self.meta["software"]})
 
     # -- time ------------------------------------------------------------------------------
     def epoch_ns(self, host_ns: int) -> int:
@@ -180,7 +219,8 @@ class Recorder:
 
     def audio(self, mic: str, block: AudioBlock, samplerate: int) -> bool:
         """Queue one audio block (copied now, so the caller may reuse its buffer)."""
-        return self._offer(("audio", mic, encode_audio(block, samplerate), block.adc_ns))
+        return self._offer(("audio", mic, encode_audio(block, samplerate), block.adc_ns,
+                            samplerate, self._trial))
 
     def event(self, source: str, kind: str, value: Any = None, *, trial: int | None = None,
               host_ns: int | None = None) -> bool:
@@ -318,6 +358,7 @@ class Recorder:
                 self.cpu_s = time.thread_time()
                 next_flush = time.monotonic() + self.flush_interval_s
         self._safe(self._note_drops)
+        self._safe(self._audio.close)
         self._safe(self._mcap.finish)
         self._safe(self._file.close)
         self.cpu_s = time.thread_time()
@@ -341,9 +382,16 @@ class Recorder:
         elif kind == "event":
             _, source, ev_kind, value, trial, host_ns = item
             self._write_event(source, ev_kind, value, trial, host_ns)
+            if source == "engine" and ev_kind == "trial_start":
+                self._audio.begin_trial(trial)
+            elif source == "engine" and ev_kind == "trial_end":
+                self._audio.end_trial(trial)
         elif kind == "audio":
-            _, mic, data, adc_ns = item
+            _, mic, data, adc_ns, samplerate, trial = item
             self._add("audio", f"/audio/{mic}", self.epoch_ns(adc_ns), adc_ns, data)
+            if trial is not None:
+                self._audio.write(mic, trial, decode_audio(data)["frames"], samplerate)
+
         elif kind == "pose":
             _, agent, p, host_ns = item
             body = {"cell": list(p.cell), "heading": p.heading, "moving": p.moving,
@@ -391,6 +439,13 @@ class Recorder:
         self._channels[topic] = channel
         self._sequence[channel] = 0
         return channel
+
+
+def _kind_of(topic: str) -> str | None:
+    for prefix, kind in (("/pm/", "pm"), ("/pose/", "pose"), ("/audio/", "audio")):
+        if topic.startswith(prefix):
+            return kind
+    return "events" if topic == "/events" else None
 
 
 def _json(obj: Any) -> bytes:

@@ -14,6 +14,8 @@ swaps in its transport step; what is in the air carries over.
 
 from __future__ import annotations
 
+import functools
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from hashlib import sha256
@@ -60,6 +62,18 @@ class Release:
     aerosol: Aerosol
 
 
+def _locked(method):
+    """Run ``method`` holding the world's lock: in real time, sensor threads read the twin
+    while the engine switches its relays and moves its agents."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
 @dataclass
 class World:
     testbed: Testbed
@@ -97,6 +111,7 @@ class World:
         self.tracers = np.zeros((0, 0))
         self.events: list[tuple[float, str, str]] = []
         self._t = self.clock.now_s
+        self._lock = threading.RLock()  # sensor loops read while the engine drives
         self._fingerprint = sha256(self.testbed.model_dump_json().encode()).hexdigest()
         self.sensor_ids = [s.id for s in self.testbed.sensors]
         serials = [f"SIM{self.seed:04d}{i:04d}" for i in range(len(self.sensor_ids))]
@@ -129,6 +144,7 @@ class World:
         if self.tracers.shape[0] not in (0, self.room.n):
             raise AssertionError("voxel count changed with the configuration")
 
+    @_locked
     def set_ac(self, power: bool, fan: str | None = None, location: str | None = None) -> None:
         self.sync()
         unit = self.testbed.ac
@@ -149,6 +165,7 @@ class World:
         self._event("ac", self.ac.label())
         self._configure()
 
+    @_locked
     def set_purifier(self, power: bool, cell: tuple[int, int] | None = None,
                      cadr_m3_per_s: float = 0.0, fan: int | None = None) -> None:
         self.sync()
@@ -164,6 +181,7 @@ class World:
         self._event("purifier", self.purifier.label())
         self._configure()
 
+    @_locked
     def set_layout(self, layout: str) -> None:
         if layout not in self.testbed.layout_names:
             known = ", ".join(self.testbed.layout_names)
@@ -173,6 +191,7 @@ class World:
         self._event("layout", layout)
         self._configure()
 
+    @_locked
     def place(self, agent: str, cell: tuple[int, int], heading: str = "N") -> None:
         """Put a rover on a cell (the sim rover's motion ends here)."""
         self.sync()
@@ -190,6 +209,7 @@ class World:
             raise SimError(f"{what}: {reason}")
 
     # ---- the cough emulator ----------------------------------------------------------------
+    @_locked
     def set_relay(self, name: str, on: bool) -> None:
         """``fog`` loads the tube while on; ``compressor`` blows it out as a puff."""
         if name not in self.relays:
@@ -218,6 +238,7 @@ class World:
             self.release(Puff(COUGH_FLOW_M3_PER_S * duration, duration, self._fog_charge_ug))
             self._fog_charge_ug = 0.0
 
+    @_locked
     def release(self, puff: Puff) -> None:
         """Put one puff into the air now, from the cougher's mouth along its heading."""
         self.sync()
@@ -234,6 +255,7 @@ class World:
         self._event("cough", f"{puff.volume_m3 * 1e3:.2f} L, {puff.mass_ug / 1e3:.1f} mg")
 
     # ---- time ------------------------------------------------------------------------------
+    @_locked
     def sync(self) -> None:
         """Step the physics up to the clock's time (relay watchdogs and microphones too)."""
         target = self.clock.now_s
@@ -258,6 +280,7 @@ class World:
             self.releases = [r for r, a in zip(self.releases, alive, strict=True) if a]
 
     # ---- what the sensors see --------------------------------------------------------------
+    @_locked
     def bins_at_sensors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """True number (#/cm3), mass (ug/m3) and diameter sum per bin at every sensor,
         background included; each of shape ``(sensors, N_BINS)``. Computed once per state of
@@ -286,11 +309,13 @@ class World:
                 diameters = diameters + per_cm3 * release.aerosol.particle_diameter_um
         return numbers, mass, diameters
 
+    @_locked
     def read_sensors(self) -> dict[str, dict[str, float]]:
         """One SPS30 reading from every sensor, now."""
         readings = self.sensors.measure(*self.bins_at_sensors())
         return dict(zip(self.sensor_ids, readings, strict=True))
 
+    @_locked
     def read_sensor(self, sensor_id: str) -> dict[str, float]:
         """One SPS30 reading from one sensor, now."""
         if sensor_id not in self.sensor_ids:

@@ -1,4 +1,5 @@
-# Every role on the simulated testbed: the physics digital twin behind the same interfaces.
+# Every role on the simulated testbed but the microphone (sim-audio.yaml has it too): the
+# physics digital twin behind the same interfaces.
 name: sim
 description: the simulated testbed (no hardware)
 sensors:
@@ -11,4 +12,6 @@ purifier:
   rover: {driver: sim, speed: 0.2 m/s}
   fan: {driver: sim, model: core-200s}
 ac: {driver: sim}
-microphone: {driver: sim}
+# The simulated 4-microphone array renders room background only for now (about 130 kB of
+# audio per simulated second, into the MCAP and audio/trial-NNNN.flac). Uncomment to record it.
+# microphone: {driver: sim}

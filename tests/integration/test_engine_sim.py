@@ -55,7 +55,8 @@ def test_quickstart_runs_on_the_sim_into_a_session(tmp_path):
 
 
 class SensorThatDies:
-    """A particle sensor that stops answering once the fog machine is on (a fake device)."""
+    """A particle sensor that stops answering for good once the fog machine is on (a fake
+    device wrapping the sim's)."""
 
     def __init__(self, inner, world):
         self.inner, self.world = inner, world
@@ -65,14 +66,15 @@ class SensorThatDies:
         return getattr(self.inner, name)
 
     def read(self):
-        if self.world.relays["fog"]:
+        self.dead = getattr(self, "dead", False) or self.world.relays["fog"]
+        if self.dead:
             from aerosafe_daq.devices.base import DeviceNotConnectedError
 
             raise DeviceNotConnectedError("unplugged", role=self.role)
         return self.inner.read()
 
 
-def test_a_device_failing_mid_cough_aborts_the_trial_with_every_relay_off(tmp_path):
+def test_a_sensor_dying_mid_cough_pauses_and_an_unattended_run_stops_with_relays_off(tmp_path):
     import pytest
 
     from aerosafe_daq.devices.registry import DeviceContext, open_device, profile_roles
@@ -90,11 +92,20 @@ def test_a_device_failing_mid_cough_aborts_the_trial_with_every_relay_off(tmp_pa
     devices["sensors.pm-11"] = SensorThatDies(devices["sensors.pm-11"], world)
     with Recorder(tmp_path / "s", clock=world.clock) as recorder:
         engine = Engine(plan, devices, world.clock, recorder, world=world)
-        with pytest.raises(EngineError, match="trial 0: sensors.pm-11: unplugged"):
+        with pytest.raises(EngineError, match=r"trial 0: sensor pm-11 silent for 1[01] s "
+                                              r"\(sensors.pm-11: unplugged\)"):
             engine.run()
     assert world.relays == {"fog": False, "compressor": False}
     session = Session(tmp_path / "s")
     assert list(session.trials["status"]) == ["aborted"]
-    baseline = session.pm[session.pm.trial == 0]
-    assert len(baseline) >= 9 * 30  # the 30 s baseline of every sensor, gathered before, is kept
-    assert baseline["t"].isna().all()  # the trial never reached its cough: no time zero
+    pm = session.pm[session.pm.trial == 0]
+    kept = pm.groupby("sensor")["t"].agg(["min", "max", "count"])
+    assert (kept["min"] == -33.0).all()  # every sensor's baseline, gathered before, is kept
+    assert kept.loc["pm-11", "max"] < -3.0  # silent from the fog on
+    others = kept.drop("pm-11")
+    assert (others["max"] >= 6.0).all() and (others["count"] >= 40).all()  # up to the pause
+    events = session.events
+    engine = list(events[events.source == "engine"]["kind"])
+    assert engine[-4:] == ["interlock", "paused", "pause answer", "trial_end"]
+    assert '"abort"' in list(events[events.kind == "pause answer"]["value"])
+    assert "silent" in session.trials["note"].iloc[0]

@@ -24,7 +24,7 @@ from aerosafe_daq.sim.world import World
 from tests.conftest import PROTOCOLS
 
 TESTBED = load_testbed(PROTOCOLS / "testbeds" / "chamber-3x3.yaml")
-PROFILE = load_profile(PROTOCOLS / "devices" / "sim.yaml", TESTBED)
+PROFILE = load_profile(PROTOCOLS / "devices" / "sim-audio.yaml", TESTBED)
 
 
 @pytest.fixture
@@ -127,7 +127,7 @@ def test_a_sim_device_needs_the_world():
 
 
 def test_devices_check_reports_every_device_as_json():
-    result = CliRunner().invoke(app, ["devices", "check", str(PROTOCOLS / "devices" / "sim.yaml"),
+    result = CliRunner().invoke(app, ["devices", "check", str(PROTOCOLS / "devices" / "sim-audio.yaml"),
                                       "--testbed", str(PROTOCOLS / "testbeds" / "chamber-3x3.yaml"),
                                       "--actuate", "--json"])
     assert result.exit_code == 0, result.output
