@@ -25,3 +25,9 @@ def recover(session: Path = typer.Argument(..., help="The session folder.")) -> 
           f"({', '.join(f'{t}: {n}' for t, n in sorted(summary.messages.items()))}){kept}")
     if summary.tear:
         print(f"the recording ended early: {summary.tear}")
+    if summary.audio_files:
+        print(f"rebuilt {len(summary.audio_files)} audio file(s) in {session / 'audio'}")
+    if summary.audio_problem:
+        print(f"audio: {summary.audio_problem}")
+    if (session / "ledger.jsonl").exists():
+        print(f"next: aerosafe run --resume {session}  runs the trials it did not finish")

@@ -18,7 +18,7 @@ from typing import Any
 from ..devices.base import DeviceError, PmSample
 
 SAMPLE_PERIOD_S = 1.0
-RETRY_S = 0.05
+RETRY_S = 0.01
 """In real time, how soon a sensor that had no new reading at its tick is asked again."""
 
 

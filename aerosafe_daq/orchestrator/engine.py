@@ -98,6 +98,7 @@ class Engine:
         if self.virtual is None:
             self.virtual = type(self.clock).__name__ == "SimClock"
         self._pause_asked = False
+        self._relay_on: dict[str, bool] = {}
         self._sampling = False
         self._next_tick = 0.0
         self._origin = 0.0
@@ -177,6 +178,8 @@ class Engine:
         except _TrialEnd as end:
             self._relays_off()
             status = end.status
+            if end.note not in self._notes:
+                self._notes.append(end.note)
             self.recorder.event("engine", status, end.note, trial=trial.index)
             self.progress(f"trial {trial.index + 1}/{total} {status}: {end.note}")
             self.status.update(message=f"trial {trial.index + 1} {status}: {end.note}")
@@ -266,6 +269,7 @@ class Engine:
     def _switch(self, trial: Trial, action: Any, scheduled_s: float) -> None:
         on = action.command == "on"
         sent = self.clock.monotonic_ns()
+        self._relay_on[action.role] = on  # before: a failed switch is still switched off
         self._device(action.role).set(on)
         value = {"detail": action.detail,
                  "scheduled_ns": self.recorder.epoch_ns(round(scheduled_s * 1e9)),
@@ -397,8 +401,17 @@ class Engine:
         self.status.update(eta_s=self._eta_rest)
 
     def _relays_off(self) -> None:
+        """Every relay off; the ones that were on are recorded as switched off for safety."""
         for role in RELAY_ROLES:
             device = self.devices.get(role)
-            if device is not None:
-                with contextlib.suppress(DeviceError):
-                    device.set(False)
+            if device is None:
+                continue
+            try:
+                device.set(False)
+            except DeviceError as exc:
+                with contextlib.suppress(Exception):
+                    self.recorder.event(role, "error", f"could not switch off: {exc}")
+                continue
+            if self._relay_on.pop(role, False):
+                with contextlib.suppress(Exception):  # the recorder may be gone already
+                    self.recorder.event(role, "off", {"detail": "safety"})

@@ -21,6 +21,7 @@ from mcap.writer import CompressionType, Writer
 
 from ..devices.base import PM_FIELDS
 from ..errors import AerosafeError
+from .audio import AudioExportError, export_audio, trial_of
 from .export import (
     EVENTS_NAME,
     MCAP_NAME,
@@ -55,6 +56,9 @@ class RecoverySummary:
     bytes_read: int = 0
     skipped: int = 0
     """Complete messages that could not be decoded into table rows (kept in the MCAP)."""
+    audio_files: list[Path] = field(default_factory=list)
+    """The ``audio/trial-NNNN.flac`` files rebuilt from the recording."""
+    audio_problem: str | None = None
 
     @property
     def total(self) -> int:
@@ -138,6 +142,8 @@ def recover(session_dir: str | Path) -> RecoverySummary:
     else:
         _rewrite(path, summary, rows)
     summary.skipped = rows.skipped
+    if any(topic.startswith("/audio/") for topic in summary.messages):
+        _rebuild_audio(folder, path, rows.events, summary)
     session = _session_id(folder)
     pm, events, trials = build_tables(session, rows.pm, rows.events, open_status="torn")
     for name, table in ((PM_NAME, pm), (EVENTS_NAME, events), (TRIALS_NAME, trials)):
@@ -179,6 +185,29 @@ def messages_of(path: Path) -> Iterator[tuple[str, int, int, bytes]]:
     if summary.tear:
         raise SalvageError(f"{path}: unreadable past byte {summary.bytes_read} "
                            f"({summary.tear})")
+
+
+def _rebuild_audio(folder: Path, path: Path, events: list[tuple],
+                   summary: RecoverySummary) -> None:
+    """The per-trial FLAC files again, from the (now finished) recording's audio."""
+    starts: dict[int, int] = {}
+    spans: list[tuple[int, int, int | None]] = []
+    for log, trial, source, kind, _value in sorted(events, key=lambda r: r[0]):
+        if source == "engine" and trial is not None and kind == "trial_start":
+            starts[trial] = log
+        elif source == "engine" and kind == "trial_end" and trial in starts:
+            spans.append((trial, starts.pop(trial), log))
+    spans += [(trial, start, None) for trial, start in starts.items()]
+    spans.sort(key=lambda span: span[1])
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        topics = [t for t in summary.messages if t.startswith("/audio/")]
+        messages = ((channel.topic, trial_of(msg.log_time, spans), msg.data)
+                    for _, channel, msg in reader.iter_messages(topics=topics))
+        try:
+            summary.audio_files = export_audio(folder, messages)
+        except AudioExportError as exc:
+            summary.audio_files, summary.audio_problem = list(exc.paths), str(exc)
 
 
 def _count(summary: RecoverySummary, topic: str, log_ns: int) -> None:

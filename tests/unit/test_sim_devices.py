@@ -127,7 +127,8 @@ def test_a_sim_device_needs_the_world():
 
 
 def test_devices_check_reports_every_device_as_json():
-    result = CliRunner().invoke(app, ["devices", "check", str(PROTOCOLS / "devices" / "sim-audio.yaml"),
+    profile = PROTOCOLS / "devices" / "sim-audio.yaml"
+    result = CliRunner().invoke(app, ["devices", "check", str(profile),
                                       "--testbed", str(PROTOCOLS / "testbeds" / "chamber-3x3.yaml"),
                                       "--actuate", "--json"])
     assert result.exit_code == 0, result.output
