@@ -150,8 +150,8 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) 
     if ran - {"done"}:
         print(f"to run the unfinished trials again: aerosafe run --resume {session}")
         return 1
-    print(f"next: aerosafe view {session}  or, in Python, aerosafe_daq.recording.Session"
-          f"('{session}')")
+    print(f"next: read it in Python with aerosafe_daq.recording.Session('{session}')"
+          " (.pm, .events, .trials; see docs/running.md)")
     return 0
 
 

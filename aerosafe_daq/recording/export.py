@@ -58,7 +58,7 @@ def _trial_conditions(trial: dict[str, Any]) -> dict[str, Any]:
 
 def build_tables(session: str, pm_rows: list[tuple], event_rows: list[tuple], *,
                  open_status: str = "running") -> tuple[pa.Table, pa.Table, pa.Table]:
-    """The pm, events and trials tables from recorded rows.
+    """The pm, events and trials tables from recorded rows (``aerosafe recover``).
 
     ``pm_rows``: ``(sensor, trial, log_ns, values)``; ``event_rows``: ``(log_ns, trial,
     source, kind, value)``. Trials come from the ``engine`` events ``trial_start`` (its value
@@ -68,6 +68,15 @@ def build_tables(session: str, pm_rows: list[tuple], event_rows: list[tuple], *,
     last ``trial_start`` on (the earlier attempts stay in events and the MCAP). Samples outside
     any trial stay in the MCAP only.
     """
+    trials = trial_records(event_rows, open_status)
+    began = {k: v["start"] for k, v in trials.items() if v["attempts"] > 1}
+    rows = [r for r in pm_rows if r[1] is not None and r[2] >= began.get(r[1], r[2])]
+    return pm_table(session, rows, trials), events_table(event_rows), trials_table(trials)
+
+
+def trial_records(event_rows: list[tuple], open_status: str = "running"
+                  ) -> dict[int, dict[str, Any]]:
+    """One trials-table record per trial (its last attempt), from the engine's events."""
     trials: dict[int, dict[str, Any]] = {}
     for log, trial, source, kind, value in sorted(event_rows, key=lambda r: r[0]):
         if source != "engine" or trial is None:
@@ -84,8 +93,24 @@ def build_tables(session: str, pm_rows: list[tuple], event_rows: list[tuple], *,
             extra = {k: v for k, v in (value.get("conditions") or {}).items()
                      if k in TRIALS_TABLE.names}
             trials[trial].update(extra, end=log, status=value.get("status", "done"))
-    began = {k: v["start"] for k, v in trials.items() if v["attempts"] > 1}
-    rows = [r for r in pm_rows if r[1] is not None and r[2] >= began.get(r[1], r[2])]
+    return trials
+
+
+def finished_trial_rows(pm_rows: list[tuple], event_rows: list[tuple]
+                        ) -> list[tuple[int, list[tuple]]]:
+    """The pm rows of each trial whose last attempt ended, in the order they ended."""
+    trials = trial_records(event_rows)
+    ended = sorted((v["end"], k) for k, v in trials.items() if v["end"] is not None)
+    by_trial: dict[int, list[tuple]] = {k: [] for _, k in ended}
+    for row in pm_rows:
+        if row[1] in by_trial and row[2] >= trials[row[1]]["start"]:
+            by_trial[row[1]].append(row)
+    return [(k, by_trial[k]) for _, k in ended]
+
+
+def pm_table(session: str, rows: list[tuple], trials: dict[int, dict[str, Any]]) -> pa.Table:
+    """pm rows ``(sensor, trial, log_ns, values)`` as the pm table; ``t`` from each trial's
+    first cough in ``trials`` (NaN before a trial's cough was recorded)."""
     cough = {k: v["cough_time"] for k, v in trials.items()}
     pm_cols: dict[str, list] = {
         "session": [session] * len(rows), "trial": [r[1] for r in rows],
@@ -94,15 +119,20 @@ def build_tables(session: str, pm_rows: list[tuple], event_rows: list[tuple], *,
               for r in rows]}
     for i, name in enumerate(PM_FIELDS):
         pm_cols[name] = [r[3][i] for r in rows]
-    pm = pa.table(pm_cols, schema=PM_TABLE)
-    events = pa.table({"time": [r[0] for r in event_rows], "trial": [r[1] for r in event_rows],
-                       "source": [r[2] for r in event_rows], "kind": [r[3] for r in event_rows],
-                       "value": [json.dumps(r[4], default=str) for r in event_rows]},
-                      schema=EVENTS_TABLE)
+    return pa.table(pm_cols, schema=PM_TABLE)
+
+
+def events_table(event_rows: list[tuple]) -> pa.Table:
+    return pa.table({"time": [r[0] for r in event_rows], "trial": [r[1] for r in event_rows],
+                     "source": [r[2] for r in event_rows], "kind": [r[3] for r in event_rows],
+                     "value": [json.dumps(r[4], default=str) for r in event_rows]},
+                    schema=EVENTS_TABLE)
+
+
+def trials_table(trials: dict[int, dict[str, Any]]) -> pa.Table:
     ordered = [trials[k] for k in sorted(trials)]
-    table = pa.table({name: [t.get(name) for t in ordered] for name in TRIALS_TABLE.names},
-                     schema=TRIALS_TABLE)
-    return pm, events, table
+    return pa.table({name: [t.get(name) for t in ordered] for name in TRIALS_TABLE.names},
+                    schema=TRIALS_TABLE)
 
 
 def _replace_atomic(tmp: Path, path: Path) -> None:

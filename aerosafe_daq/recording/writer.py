@@ -33,18 +33,15 @@ from ..devices.base import PM_FIELDS, AudioBlock, PmSample, Pose
 from ..errors import AerosafeError
 from .audio import TrialAudio
 from .export import (
-    EVENTS_NAME,
     MCAP_NAME,
-    PM_NAME,
     SESSION_NAME,
-    TRIALS_NAME,
-    build_tables,
+    finished_trial_rows,
     iso_utc,
     session_meta,
     write_json_atomic,
-    write_table_atomic,
 )
 from .salvage import Rows, messages_of, previous_recording
+from .tables import SessionTables
 
 AUDIO_ENCODING = "x-aerosafe-pcm"
 """Message encoding of ``/audio/<mic>``: u32 LE header length, JSON header, int16 LE PCM."""
@@ -112,7 +109,8 @@ def decode_audio(data: bytes) -> dict[str, Any]:
 class _Snapshot:
     def __init__(self) -> None:
         self.done = threading.Event()
-        self.pm: list = []
+        self.ended: list = []
+        self.open: list = []
         self.events: list = []
 
 
@@ -151,7 +149,10 @@ class Recorder:
         """CPU seconds the writer thread has used (updated at each flush)."""
         self._trial: int | None = None
         self._order: list[int] = []
-        self._pm_rows: list[tuple] = []
+        self._pm_open: dict[int, list[tuple]] = {}
+        """pm table rows of each trial started and not yet ended (its current attempt)."""
+        self._pm_ended: list[tuple[int, list[tuple]]] = []
+        """Rows of trials that ended since the last export, for their part files."""
         self._event_rows: list[tuple] = []
         self._finished = False
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed by the writer thread
@@ -159,6 +160,7 @@ class Recorder:
                             compression=CompressionType.LZ4)
         self._mcap.start(profile="", library="aerosafe_daq")
         self._audio = TrialAudio(self.dir)
+        self._tables = SessionTables(self.dir, self.session_id)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
@@ -184,7 +186,8 @@ class Recorder:
                 continue  # not a topic this recorder writes
             self._add(kind, topic, log_ns, publish_ns, data)
             rows.add(topic, log_ns, data)
-        self._pm_rows, self._event_rows = rows.pm, rows.events
+        self._event_rows = rows.events
+        self._pm_ended = finished_trial_rows(rows.pm, rows.events)  # the rest run again
         self._mcap.flush()
         self._file.flush()
         os.fsync(self._file.fileno())
@@ -291,7 +294,8 @@ class Recorder:
         if not snap.done.wait(self.control_timeout_s):
             raise RecordingError(f"{self.path}: writer did not answer within "
                                  f"{self.control_timeout_s:g} s; tables not exported")
-        self._write_tables(snap.pm, snap.events, open_status="running")
+        self._tables.add_finished(snap.ended, snap.events)
+        self._tables.write(snap.open, snap.events, open_status="running")
 
     def update_meta(self, **fields: Any) -> None:
         """Merge ``fields`` into session.json and rewrite it atomically."""
@@ -310,7 +314,11 @@ class Recorder:
         self._thread.join(self.control_timeout_s + 30)
         if self._thread.is_alive():
             raise RecordingError(f"{self.path}: writer thread did not stop; MCAP left unfinished")
-        self._write_tables(self._pm_rows, self._event_rows, open_status="unfinished")
+        self._tables.add_finished(self._pm_ended, self._event_rows)
+        self._pm_ended = []
+        self._tables.write([r for rows in self._pm_open.values() for r in rows],
+                           self._event_rows, open_status="unfinished")
+        self._tables.close()
         end = self.now_ns()
         self.update_meta(end=iso_utc(end), end_ns=end, order=list(self._order),
                          recording={"messages": self.written, "dropped": self._dropped,
@@ -330,11 +338,6 @@ class Recorder:
         except queue.Full as exc:
             raise RecordingError(f"{self.path}: writer queue full for "
                                  f"{self.control_timeout_s:g} s (disk stalled?)") from exc
-
-    def _write_tables(self, pm_rows: list, event_rows: list, open_status: str) -> None:
-        tables = build_tables(self.session_id, pm_rows, event_rows, open_status=open_status)
-        for name, table in zip((PM_NAME, EVENTS_NAME, TRIALS_NAME), tables, strict=True):
-            write_table_atomic(table, self.dir / name)
 
     # -- the writer thread ------------------------------------------------------------------
     def _run(self) -> None:
@@ -378,13 +381,17 @@ class Recorder:
                     "trial": trial}
             log = self.epoch_ns(s.host_ns)
             self._add("pm", f"/pm/{sensor}", log, device_ns or s.host_ns, _json(body))
-            self._pm_rows.append((sensor, trial, log, tuple(float(body[k]) for k in PM_FIELDS)))
+            if trial is not None:
+                self._pm_open.setdefault(trial, []).append(
+                    (sensor, trial, log, tuple(float(body[k]) for k in PM_FIELDS)))
         elif kind == "event":
             _, source, ev_kind, value, trial, host_ns = item
             self._write_event(source, ev_kind, value, trial, host_ns)
             if source == "engine" and ev_kind == "trial_start":
+                self._pm_open[trial] = []  # a trial run again keeps its last attempt
                 self._audio.begin_trial(trial)
             elif source == "engine" and ev_kind == "trial_end":
+                self._pm_ended.append((trial, self._pm_open.pop(trial, [])))
                 self._audio.end_trial(trial)
         elif kind == "audio":
             _, mic, data, adc_ns, samplerate, trial = item
@@ -402,7 +409,9 @@ class Recorder:
             try:
                 self._mcap.flush()
             finally:
-                snap.pm, snap.events = list(self._pm_rows), list(self._event_rows)
+                snap.ended, self._pm_ended = self._pm_ended, []
+                snap.open = [r for rows in self._pm_open.values() for r in rows]
+                snap.events = list(self._event_rows)
                 snap.done.set()
 
     def _write_event(self, source: str, kind: str, value: Any, trial: int | None,
