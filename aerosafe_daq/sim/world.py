@@ -104,6 +104,11 @@ class World:
         self._changes = 0  # counts changes to the air between steps (puffs, configurations)
         self._bins_key: tuple | None = None
         self._bins: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._readings_key: tuple | None = None
+        self._readings: dict[str, dict[str, float]] = {}
+        """One measurement of every unit per state of the air, handed out unit by unit (the
+        sensors of one second are read one after another; measuring them together is 9x
+        cheaper)."""
         self._fog_since: float | None = None
         self._valve_since: float | None = None
         self._fog_charge_ug = 0.0
@@ -322,6 +327,13 @@ class World:
             raise SimError(f"no sensor {sensor_id!r} on testbed {self.testbed.name!r}")
         i = self.sensor_ids.index(sensor_id)
         numbers, mass, diameters = self.bins_at_sensors()
+        if self._readings_key != self._bins_key:  # the air changed: every unit measures anew
+            self._readings_key = self._bins_key
+            self._readings = dict(zip(self.sensor_ids, self.sensors.measure(
+                numbers, mass, diameters), strict=True))
+        reading = self._readings.pop(sensor_id, None)  # each unit's first read of this state
+        if reading is not None:
+            return reading
         return self.sensors.measure(numbers[i:i + 1], mass[i:i + 1], diameters[i:i + 1],
                                     units=[i])[0]
 
