@@ -14,13 +14,8 @@ from .export import (
 )
 from .reader import Dataset, JsonDecoderFactory, Message, Session, SessionError
 from .salvage import RecoverySummary, SalvageError, recover
-from .writer import (
-    AUDIO_ENCODING,
-    Recorder,
-    RecordingError,
-    decode_audio,
-    encode_audio,
-)
+from .schema import AUDIO_ENCODING, decode_audio, encode_audio
+from .writer import Recorder, RecordingError
 
 __all__ = ["AUDIO_ENCODING", "SESSION_KEYS", "Dataset", "JsonDecoderFactory", "Message",
            "Recorder", "RecordingError", "RecoverySummary", "SalvageError", "Session",

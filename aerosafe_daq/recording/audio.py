@@ -202,7 +202,7 @@ def export_audio(session_dir: str | Path,
                  primary_mic: str | None = None) -> list[Path]:
     """Rebuild the session's FLAC files from ``(topic, trial, data)`` audio messages.
 
-    ``data`` is an ``/audio/<mic>`` message as :func:`~.writer.encode_audio` wrote it; other
+    ``data`` is an ``/audio/<mic>`` message as :func:`~.schema.encode_audio` wrote it; other
     topics and messages with ``trial`` None are skipped. Give the messages in log-time order:
     a trial's file is finished when a message of another trial comes, and a trial that comes
     back later is a new attempt whose file replaces the earlier one. Every file that can be
@@ -210,7 +210,7 @@ def export_audio(session_dir: str | Path,
     raised together at the end as one
     :class:`AudioExportError` whose ``paths`` are the files written. Returns those paths.
     """
-    from .writer import decode_audio  # here, so that writer.py can import this module
+    from .schema import decode_audio
 
     audio = TrialAudio(session_dir, primary_mic=primary_mic)
     problems: list[str] = []

@@ -30,10 +30,7 @@ from .export import (
     TRIALS_NAME,
     TRIALS_TABLE,
 )
-from .writer import (
-    AUDIO_ENCODING,
-    decode_audio,
-)
+from .schema import AUDIO_ENCODING, decode_audio
 
 
 class SessionError(AerosafeError, OSError):

@@ -7,12 +7,13 @@ writer thread records each run of drops as a ``recorder``/``dropped`` event). Th
 owns the ``mcap.Writer``, flushes it every ``flush_interval_s`` of wall time (so a SIGKILL loses
 at most that, plus what was still queued) and keeps the rows the Parquet tables are built from.
 
-Topics: ``/pm/<sensor>`` and ``/pose/<agent>`` and ``/events`` are JSON with a JSON schema.
-``/audio/<mic>`` uses :data:`AUDIO_ENCODING`: ``uint32 LE header length | JSON header |
-interleaved int16 LE PCM`` (Foxglove's RawAudio is protobuf only, and protobuf is not a
-dependency). The whole file is lz4-compressed: mcap compresses per file, and zstd gains nothing
-on PCM. ``log_time`` is session epoch ns (one wall/monotonic anchor taken at start);
-``publish_time`` is the source's own stamp (host ``monotonic_ns``, or a device time if given).
+Topics and message layouts are in :mod:`.schema`. The whole file is lz4-compressed: mcap
+compresses per file, and zstd gains nothing on PCM. ``log_time`` is session epoch ns (one
+wall/monotonic anchor taken at start); ``publish_time`` is the source's own stamp (host
+``monotonic_ns``, or a device time if given). At each trial's end the writer thread hands the
+trial's rows to :class:`~.tables.SessionTables` and its audio file to
+:class:`~.audio.TrialAudio`. ``resume=True`` continues a session: its earlier recording is
+copied into the new ``recording.mcap`` first, so a session always has one.
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from ..clock import Clock, RealClock
@@ -41,35 +41,9 @@ from .export import (
     write_json_atomic,
 )
 from .salvage import Rows, messages_of, previous_recording
+from .schema import AUDIO_ENCODING, SCHEMAS, decode_audio, encode_audio
 from .tables import SessionTables
 
-AUDIO_ENCODING = "x-aerosafe-pcm"
-"""Message encoding of ``/audio/<mic>``: u32 LE header length, JSON header, int16 LE PCM."""
-
-_NUM = {"type": "number"}
-_INT = {"type": "integer"}
-PM_SCHEMA = {"type": "object", "title": "aerosafe.PmSample",
-             "properties": {**{k: _NUM for k in PM_FIELDS}, "host_ns": _INT, "status": _INT,
-                            "trial": {"type": ["integer", "null"]}},
-             "required": [*PM_FIELDS, "host_ns", "status"]}
-EVENT_SCHEMA = {"type": "object", "title": "aerosafe.Event",
-                "properties": {"source": {"type": "string"}, "kind": {"type": "string"},
-                               "value": {}, "trial": {"type": ["integer", "null"]},
-                               "host_ns": _INT},
-                "required": ["source", "kind", "value"]}
-POSE_SCHEMA = {"type": "object", "title": "aerosafe.Pose",
-               "properties": {"cell": {"type": "array", "items": _INT},
-                              "heading": {"type": "string"}, "moving": {"type": "boolean"},
-                              "x_m": {"type": ["number", "null"]},
-                              "y_m": {"type": ["number", "null"]}, "host_ns": _INT},
-               "required": ["cell", "heading", "host_ns"]}
-AUDIO_SCHEMA = {"type": "object", "title": "aerosafe.AudioBlockHeader",
-                "description": "Header of an x-aerosafe-pcm message; PCM follows it.",
-                "properties": {"adc_ns": _INT, "first_frame": _INT, "overflow": {},
-                               "samplerate": _INT, "channels": _INT,
-                               "format": {"const": "pcm-s16le"}},
-                "required": ["adc_ns", "first_frame", "samplerate", "channels", "format"]}
-_SCHEMAS = {"pm": PM_SCHEMA, "events": EVENT_SCHEMA, "pose": POSE_SCHEMA, "audio": AUDIO_SCHEMA}
 _STOP = object()
 
 
@@ -83,27 +57,6 @@ def epoch_anchor_ns(clock: Clock) -> int:
     wall = clock.time_ns()
     m1 = clock.monotonic_ns()
     return wall - (m0 + m1) // 2
-
-
-def encode_audio(block: AudioBlock, samplerate: int) -> bytes:
-    """One audio message: header length, JSON header, interleaved int16 little-endian PCM."""
-    frames = np.asarray(block.frames)
-    if frames.ndim == 1:
-        frames = frames[:, None]
-    header = json.dumps({"adc_ns": int(block.adc_ns), "first_frame": int(block.first_frame),
-                         "overflow": bool(block.overflow), "samplerate": int(samplerate),
-                         "channels": int(frames.shape[1]), "format": "pcm-s16le"}).encode()
-    pcm = np.ascontiguousarray(frames, dtype="<i2").tobytes()
-    return len(header).to_bytes(4, "little") + header + pcm
-
-
-def decode_audio(data: bytes) -> dict[str, Any]:
-    """The header fields of an audio message plus ``frames``, int16 ``(frames, channels)``."""
-    size = int.from_bytes(data[:4], "little")
-    header = json.loads(data[4:4 + size])
-    pcm = np.frombuffer(data, dtype="<i2", offset=4 + size)
-    header["frames"] = pcm.reshape(-1, header["channels"]).astype(np.int16)
-    return header
 
 
 class _Snapshot:
@@ -442,7 +395,7 @@ class Recorder:
     def _register(self, schema: str, topic: str) -> int:
         if schema not in self._schemas:
             self._schemas[schema] = self._mcap.register_schema(
-                _SCHEMAS[schema]["title"], "jsonschema", _json(_SCHEMAS[schema]))
+                SCHEMAS[schema]["title"], "jsonschema", _json(SCHEMAS[schema]))
         encoding = AUDIO_ENCODING if schema == "audio" else "json"
         channel = self._mcap.register_channel(topic, encoding, self._schemas[schema])
         self._channels[topic] = channel

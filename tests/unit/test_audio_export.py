@@ -9,7 +9,7 @@ import soundfile as sf
 from aerosafe_daq.devices.base import AudioBlock
 from aerosafe_daq.errors import AerosafeError
 from aerosafe_daq.recording.audio import AudioExportError, TrialAudio, export_audio, trial_of
-from aerosafe_daq.recording.writer import encode_audio
+from aerosafe_daq.recording.schema import encode_audio
 
 RATE = 16000
 
