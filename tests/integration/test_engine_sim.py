@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pytest
 from typer.testing import CliRunner
 
 from aerosafe_daq.cli import app
@@ -109,3 +110,45 @@ def test_a_sensor_dying_mid_cough_pauses_and_an_unattended_run_stops_with_relays
     assert engine[-4:] == ["interlock", "paused", "pause answer", "trial_end"]
     assert '"abort"' in list(events[events.kind == "pause answer"]["value"])
     assert "silent" in session.trials["note"].iloc[0]
+
+
+@pytest.mark.slow
+def test_the_grid_sweep_runs_every_planned_trial_with_its_conditions(tmp_path):
+    """All 396 trials of protocols/grid-sweep.yaml through the engine and the recorder, each
+    trial's baseline and record shortened (the full sweep is days of simulated time) and the
+    twin on a coarse grid; every other part of each trial as planned."""
+    from dataclasses import replace
+
+    from aerosafe_daq.devices.registry import DeviceContext, open_device, profile_roles
+    from aerosafe_daq.orchestrator import Engine
+    from aerosafe_daq.protocol.plan import SettleRule
+    from aerosafe_daq.recording import Recorder
+    from aerosafe_daq.sim.world import World
+
+    plan = load_protocol(PROTOCOLS / "grid-sweep.yaml")
+    short = SettleRule(until="none")
+    plan.steps = [replace(s, baseline_s=2.0, record_s=3.0, settle=short)
+                  if hasattr(s, "cough_cell") else s for s in plan.steps]
+    world = World(plan.testbed, resolution_m=0.3, seed=plan.seed)
+    context = DeviceContext(clock=world.clock, world=world)
+    devices = {role: open_device(role, entry, context)
+               for role, entry in profile_roles(plan.profile, world.sensor_ids)}
+    for device in devices.values():
+        device.connect()
+    with Recorder(tmp_path / "s", clock=world.clock) as recorder:
+        outcomes = Engine(plan, devices, world.clock, recorder, world=world).run()
+    assert [o.status for o in outcomes] == ["done"] * 396
+    trials = Session(tmp_path / "s").trials.sort_values("trial")
+    assert len(trials) == len(plan.trials) == 396
+    for row, trial in zip(trials.itertuples(), plan.trials, strict=True):
+        assert (row.cough_row, row.cough_col, row.orientation) == (*trial.cough_cell,
+                                                                    trial.orientation)
+        assert bool(row.ac_power) == trial.ac.power
+        assert (row.ac_fan if trial.ac.power else None) == trial.ac.fan
+        if trial.purifier.power:
+            assert (row.purifier_row, row.purifier_col, row.purifier_fan) == (
+                *trial.purifier.cell, trial.purifier.fan)
+        else:
+            assert pd.isna(row.purifier_row)
+    pm = Session(tmp_path / "s").pm
+    assert pm.groupby("trial")["sensor"].nunique().eq(9).all()
