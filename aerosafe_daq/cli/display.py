@@ -8,7 +8,9 @@ per change of trial or phase, and each new message, so logs stay readable.
 
 from __future__ import annotations
 
+import contextlib
 import threading
+from collections.abc import Iterator
 
 from rich.console import Console, Group, RenderableType
 from rich.live import Live
@@ -85,6 +87,7 @@ class LiveDisplay:
         self._tick = threading.Lock()  # the display thread vs a refresh() from outside
         self._shown: tuple[int | None, str] | None = None
         self._message = ""
+        self._held = False
 
     def __enter__(self) -> LiveDisplay:
         if self.console.is_terminal:
@@ -106,10 +109,28 @@ class LiveDisplay:
             self._live.stop()
             self._live = None
 
+    @contextlib.contextmanager
+    def suspended(self) -> Iterator[None]:
+        """Hold the panel while the operator is asked something at the terminal."""
+        with self._tick:
+            self._held = True
+            if self._live is not None:
+                self._live.stop()
+        try:
+            yield
+        finally:
+            with self._tick:
+                self._held = False
+                if self._live is not None:
+                    self._live.start()
+            self.refresh()
+
     def refresh(self) -> None:
         """Draw the status now, as the display thread does each tick."""
         snap = self.status.snapshot()
         with self._tick:
+            if self._held:
+                return
             if self._live is not None:
                 self._live.update(render(snap, self.grid), refresh=True)
                 return

@@ -85,9 +85,9 @@ def _resumed(session: Path):
 
 
 def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) -> int:
-    from ..orchestrator import Engine, RunAborted
+    from ..orchestrator import Engine, RunAborted, RunStatus
     from ..recording import Recorder
-    from .display import grid_of
+    from .display import LiveDisplay, grid_of
 
     profile, testbed = plan.profile, plan.testbed
     roles = profile_roles(profile, [s.id for s in testbed.sensors])
@@ -122,21 +122,22 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) 
         ledger.run(resume=resume, trials=todo)
         limits = {role.partition(".")[2]: float(getattr(entry, "silent_limit", 10.0))
                   for role, entry in roles if role.startswith("sensors.")}
+        status = RunStatus(protocol=plan.name, session=str(session))
+        display = LiveDisplay(status, console, grid=grid_of(testbed))
         engine = Engine(plan, opened, clock, recorder, world=world, ledger=ledger, only=todo,
-                        confirm=_confirm(profile.all_simulated), ask=_ask, progress=print,
-                        silent_limits=limits)
-        engine.status.update(protocol=plan.name, session=str(session))
+                        confirm=_held(display, _confirm(profile.all_simulated)),
+                        ask=_held(display, _ask), progress=print, silent_limits=limits,
+                        status=status)
         if resume:
             print(f"resuming {session}: {len(todo)} of {len(plan.trials)} trials to run "
                   f"(trials {', '.join(str(i) for i in todo)})")
         try:
-            with _signals(engine), _display(engine.status, grid_of(testbed)):
+            with _signals(engine), display if console.is_terminal else contextlib.nullcontext():
                 outcomes = engine.run()
         except RunAborted as exc:
             stopped = str(exc)
         except (KeyboardInterrupt, RunTerminated) as exc:
             stopped = "ended by SIGTERM" if isinstance(exc, RunTerminated) else "interrupted"
-    ran = {o.status for o in outcomes}
     done = sum(ledger.state.status.get(t.index) == "done" for t in plan.trials)
     print(f"session {session}: {done} of {len(plan.trials)} trials done "
           f"(pm.parquet, events.parquet, trials.parquet, recording.mcap)")
@@ -147,24 +148,26 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) 
         print(f"run stopped: {stopped}\ncarry on with: aerosafe run --resume {session}",
               file=sys.stderr)
         return 1
-    if ran - {"done"}:
-        print(f"to run the unfinished trials again: aerosafe run --resume {session}")
+    unfinished = ledger.state.unfinished([t.index for t in plan.trials])
+    if unfinished:  # aborted by an interlock: the operator fixes the cause and resumes
+        print(f"to run trials {', '.join(map(str, unfinished))} again: "
+              f"aerosafe run --resume {session}")
         return 1
     print(f"next: read it in Python with aerosafe_daq.recording.Session('{session}')"
           " (.pm, .events, .trials; see docs/running.md)")
     return 0
 
 
-@contextlib.contextmanager
-def _display(status, grid) -> Iterator[None]:
-    """The live panel on a terminal; elsewhere the engine's progress lines are the log."""
-    if not console.is_terminal:
-        yield
-        return
-    from .display import LiveDisplay
+def _held(display, ask):
+    """``ask`` with the live panel held while the operator answers at the terminal. Off a
+    terminal the panel is not shown: the engine's progress lines are the log."""
+    def held(message: str):
+        if not console.is_terminal:
+            return ask(message)
+        with display.suspended():
+            return ask(message)
 
-    with LiveDisplay(status, console, grid=grid):
-        yield
+    return held
 
 
 @contextlib.contextmanager

@@ -165,3 +165,50 @@ def test_ctrl_c_pauses_and_with_no_operator_the_run_stops_cleanly(protocol, tmp_
     kinds = list(recorded.events.query("source == 'engine'")["kind"])
     assert kinds[-3:] == ["paused", "pause answer", "trial_end"]
     assert os.path.exists(session / "ledger.jsonl")
+
+
+def _read_until(fd: int, needle: bytes, timeout_s: float = 30.0) -> bytes:
+    import select
+
+    seen = b""
+    deadline = time.monotonic() + timeout_s
+    while needle not in seen:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"no {needle!r} in the terminal; got {seen[-800:]!r}")
+        ready, _, _ = select.select([fd], [], [], 0.2)
+        if ready:
+            try:
+                seen += os.read(fd, 65536)
+            except OSError:  # the child closed the terminal
+                break
+    return seen
+
+
+def test_ctrl_c_at_a_terminal_asks_and_skip_ends_the_trial_and_the_run_goes_on(protocol,
+                                                                               tmp_path):
+    """The operator's own view: the live panel, Ctrl-C, the question, an answer."""
+    import pty
+
+    session = tmp_path / "session"
+    pid, fd = pty.fork()
+    if pid == 0:  # the child: aerosafe run on this terminal
+        os.chdir(REPO)
+        os.execv(sys.executable, [sys.executable, "-m", "aerosafe_daq", "run", str(protocol),
+                                  "--out", str(session), "--clock", "real"])
+    try:
+        _read_until(fd, b"trial 1/3")
+        time.sleep(1.0)
+        os.write(fd, b"\x03")  # Ctrl-C: the terminal sends SIGINT
+        _read_until(fd, b"[r]esume, [s]kip trial, [a]bort?")
+        os.write(fd, b"s\n")
+        rest = _read_until(fd, b"3 trials done", timeout_s=60)
+        _, status = os.waitpid(pid, 0)
+    finally:
+        os.close(fd)
+    assert b"2 of 3 trials done" in rest and b"trial 0: skipped (paused by the operator)" in rest
+    assert os.waitstatus_to_exitcode(status) == 0  # skipping is the operator's decision
+    recorded = Session(session)
+    assert list(recorded.trials.sort_values("trial")["status"]) == ["skipped", "done", "done"]
+    answers = recorded.events.query("kind == 'pause answer'")["value"]
+    assert list(answers) == ['"skip"']
+    assert read_ledger(session / "ledger.jsonl").unfinished([0, 1, 2]) == []  # skip is final
