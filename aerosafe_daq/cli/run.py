@@ -13,11 +13,11 @@ import signal
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import typer
 
-from .. import __version__
 from ..devices.registry import context_for, open_device, profile_roles
 from ..errors import AerosafeError
 from ..orchestrator.ledger import LEDGER_NAME, Ledger
@@ -45,6 +45,8 @@ def run(
                               "real otherwise; sim; real (run the sim at the lab's pace)."),
     resume: Path | None = typer.Option(None, "--resume", help="Carry on this session at its "
                                        "first unfinished trial."),
+    operator: str | None = typer.Option(None, help="Who runs the experiment, for session.json "
+                                        "(default: the login name)."),
 ) -> None:
     """Run every trial of a protocol on its devices and record the session."""
     with reporting():
@@ -61,10 +63,20 @@ def run(
             plan = load_protocol(protocol, devices)
             code = _run(plan, out, clock, {"protocol_file": str(protocol.resolve()),
                                            "devices_file": str(devices.resolve())
-                                           if devices else None, "clock_mode": clock},
+                                           if devices else None, "clock_mode": clock,
+                                           "operator": operator or _login()},
                         resume=False)
     if code:
         raise typer.Exit(code)
+
+
+def _login() -> str | None:
+    import getpass
+
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):
+        return None
 
 
 def _resumed(session: Path):
@@ -85,70 +97,82 @@ def _resumed(session: Path):
 
 
 def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) -> int:
-    from ..orchestrator import Engine, RunAborted, RunStatus
+    from ..orchestrator import Engine, EngineError, RunStatus
     from ..recording import Recorder
     from .display import LiveDisplay, grid_of
 
     profile, testbed = plan.profile, plan.testbed
     roles = profile_roles(profile, [s.id for s in testbed.sensors])
-    context = context_for(profile, testbed, plan.seed,
-                          real_time={"auto": None, "sim": False, "real": True}[clock_mode])
+    status = RunStatus(protocol=plan.name)
+    display = LiveDisplay(status, console, grid=grid_of(testbed))
+    operator = _Operator(_held(display, _confirm(profile.all_simulated)))
+    context = replace(context_for(profile, testbed, plan.seed, real_time={
+        "auto": None, "sim": False, "real": True}[clock_mode]), operator=operator)
     clock, world = context.clock, context.world
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock.time_ns() / 1e9))
     session = out or Path("datasets") / f"{plan.name}-{stamp}"
     if not resume and (session / LEDGER_NAME).exists():
         raise ArgumentError(f"{session} already holds a session: resume it with "
                             f"aerosafe run --resume {session}, or choose another --out")
-    session.mkdir(parents=True, exist_ok=True)
-    ledger = Ledger(session)
-    todo = ledger.state.unfinished([t.index for t in plan.trials])
+    ledger_state = (Ledger(session).state if (session / LEDGER_NAME).exists() else None)
+    todo = (ledger_state.unfinished([t.index for t in plan.trials]) if ledger_state
+            else [t.index for t in plan.trials])
     if resume and not todo:
-        print(f"session {session}: every trial is already done; nothing to resume")
+        print(f"session {session}: every trial is done or skipped; nothing to resume")
         return 0
-    outcomes, stopped = [], None
-    with contextlib.ExitStack() as stack:
-        opened = {}
-        for role, entry in roles:
-            opened[role] = stack.enter_context(open_device(role, entry, context))
-        meta = {"protocol": plan.protocol.model_dump(mode="json"),
-                "protocol_hash": plan.protocol_hash, "seed": plan.seed, **given,
-                "testbed": testbed.model_dump(mode="json"),
-                "device_profile": profile.model_dump(mode="json"),
-                "sensors": {r: d.describe().to_dict() for r, d in opened.items()
-                            if r.startswith("sensors.")},
-                "realised_order": [t.index for t in plan.trials],
-                "software": {"aerosafe-daq": __version__}}
-        recorder = stack.enter_context(Recorder(session, meta=meta, clock=clock, resume=resume))
-        ledger.run(resume=resume, trials=todo)
-        limits = {role.partition(".")[2]: float(getattr(entry, "silent_limit", 10.0))
-                  for role, entry in roles if role.startswith("sensors.")}
-        status = RunStatus(protocol=plan.name, session=str(session))
-        display = LiveDisplay(status, console, grid=grid_of(testbed))
-        engine = Engine(plan, opened, clock, recorder, world=world, ledger=ledger, only=todo,
-                        confirm=_held(display, _confirm(profile.all_simulated)),
-                        ask=_held(display, _ask), progress=print, silent_limits=limits,
-                        status=status)
-        if resume:
-            print(f"resuming {session}: {len(todo)} of {len(plan.trials)} trials to run "
-                  f"(trials {', '.join(str(i) for i in todo)})")
+    status.update(session=str(session))
+    stopped, engine = None, None
+    with _signals(lambda: engine), contextlib.ExitStack() as stack:
         try:
-            with _signals(engine), display if console.is_terminal else contextlib.nullcontext():
-                outcomes = engine.run()
-        except RunAborted as exc:
+            opened = {}
+            for role, entry in roles:
+                opened[role] = stack.enter_context(open_device(role, entry, context))
+            session.mkdir(parents=True, exist_ok=True)
+            meta = {"protocol": plan.protocol.model_dump(mode="json"),
+                    "protocol_hash": plan.protocol_hash, "seed": plan.seed, **given,
+                    "testbed": testbed.model_dump(mode="json"),
+                    "device_profile": profile.model_dump(mode="json"),
+                    "sensors": {r: d.describe().to_dict() for r, d in opened.items()
+                                if r.startswith("sensors.")},
+                    "realised_order": [t.index for t in plan.trials]}
+            recorder = stack.enter_context(Recorder(session, meta=meta, clock=clock,
+                                                    resume=resume))
+            ledger = Ledger(session)
+            ledger.run(resume=resume, trials=todo)
+            limits = {role.partition(".")[2]: float(getattr(entry, "silent_limit", 10.0))
+                      for role, entry in roles if role.startswith("sensors.")}
+            engine = Engine(plan, opened, clock, recorder, world=world, ledger=ledger,
+                            only=todo, confirm=operator.confirm, ask=_held(display, _ask),
+                            progress=print, silent_limits=limits, status=status)
+            if resume:
+                print(f"resuming {session}: {len(todo)} of {len(plan.trials)} trials to run "
+                      f"(trials {', '.join(str(i) for i in todo)})")
+            with display if console.is_terminal else contextlib.nullcontext():
+                engine.run()
+        except EngineError as exc:  # an answer to a pause, or a relay that failed
             stopped = str(exc)
         except (KeyboardInterrupt, RunTerminated) as exc:
             stopped = "ended by SIGTERM" if isinstance(exc, RunTerminated) else "interrupted"
-    done = sum(ledger.state.status.get(t.index) == "done" for t in plan.trials)
+            if engine is None:  # before the first trial: nothing was recorded
+                print(f"run {stopped} before it started", file=sys.stderr)
+                return 1
+    return _summary(plan, session, engine, stopped)
+
+
+def _summary(plan, session: Path, engine, stopped: str | None) -> int:
+    """What happened, where it is, and what to do next; the exit code."""
+    state = engine.ledger.state
+    done = sum(state.status.get(t.index) == "done" for t in plan.trials)
     print(f"session {session}: {done} of {len(plan.trials)} trials done "
           f"(pm.parquet, events.parquet, trials.parquet, recording.mcap)")
-    for outcome in outcomes:
+    for outcome in engine.outcomes:
         if outcome.status != "done":
             print(f"  trial {outcome.index}: {outcome.status} ({outcome.note})")
     if stopped:
         print(f"run stopped: {stopped}\ncarry on with: aerosafe run --resume {session}",
               file=sys.stderr)
         return 1
-    unfinished = ledger.state.unfinished([t.index for t in plan.trials])
+    unfinished = state.unfinished([t.index for t in plan.trials])
     if unfinished:  # aborted by an interlock: the operator fixes the cause and resumes
         print(f"to run trials {', '.join(map(str, unfinished))} again: "
               f"aerosafe run --resume {session}")
@@ -156,6 +180,13 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) 
     print(f"next: read it in Python with aerosafe_daq.recording.Session('{session}')"
           " (.pm, .events, .trials; see docs/running.md)")
     return 0
+
+
+class _Operator:
+    """The person at the testbed, for devices that need a hand (the manual AC)."""
+
+    def __init__(self, confirm):
+        self.confirm = confirm
 
 
 def _held(display, ask):
@@ -172,14 +203,16 @@ def _held(display, ask):
 
 @contextlib.contextmanager
 def _signals(engine) -> Iterator[None]:
-    """Ctrl-C pauses the engine (a second one while paused interrupts); SIGTERM ends the run
-    with every relay off at once, before anything else runs."""
+    """Ctrl-C pauses the engine (``engine()`` gives it; a second Ctrl-C while paused, or one
+    before the run starts, interrupts); SIGTERM switches every relay off at once and ends the
+    run, recording finished."""
     from ..devices import relay
 
     def on_int(signum, frame):
-        if engine.status.phase == "paused":
+        running = engine()
+        if running is None or running.status.phase == "paused":
             raise KeyboardInterrupt
-        engine.request_pause()
+        running.request_pause()
 
     def on_term(signum, frame):
         relay.all_off()

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import typer
 
+from ..errors import AerosafeError
 from .common import reporting
 
 
@@ -29,5 +31,15 @@ def recover(session: Path = typer.Argument(..., help="The session folder.")) -> 
         print(f"rebuilt {len(summary.audio_files)} audio file(s) in {session / 'audio'}")
     if summary.audio_problem:
         print(f"audio: {summary.audio_problem}")
-    if (session / "ledger.jsonl").exists():
-        print(f"next: aerosafe run --resume {session}  runs the trials it did not finish")
+    ledger = session / "ledger.jsonl"
+    if ledger.exists():
+        from ..orchestrator import read_ledger
+
+        try:
+            trials = json.loads((session / "session.json").read_text())["realised_order"]
+            left = read_ledger(ledger).unfinished(list(trials))
+        except (OSError, ValueError, KeyError, TypeError, AerosafeError):
+            left = []
+        if left:
+            print(f"next: aerosafe run --resume {session}  runs trials "
+                  f"{', '.join(map(str, left))} (not finished)")

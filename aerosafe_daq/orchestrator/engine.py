@@ -104,6 +104,8 @@ class Engine:
         self._origin = 0.0
         self._notes: list[str] = []
         self._estimates = {t.index: t.max_s for t in estimate(self.plan).trials}
+        self.outcomes: list[TrialOutcome] = []
+        """The trials ended so far in this run (also when it stopped early)."""
 
     # ---- the run ---------------------------------------------------------------------------
     def request_pause(self) -> None:
@@ -122,7 +124,8 @@ class Engine:
                            trials_done=len(self.plan.trials) - len(todo), now_s=self.clock.now_s)
         self._began, self._eta_rest = self.clock.now_s, 0.0
         self._update_eta(todo)
-        outcomes: list[TrialOutcome] = []
+        self.outcomes: list[TrialOutcome] = []
+        outcomes = self.outcomes
         mic = self.devices.get("microphone")
         try:
             self._acq.start()
@@ -160,7 +163,7 @@ class Engine:
         total = len(self.plan.trials)
         description = (f"cough at {list(trial.cough_cell)} {trial.orientation}, AC "
                        f"{trial.ac.label()}, purifier {trial.purifier.label()}")
-        self.progress(f"trial {trial.index + 1}/{total}: {description}")
+        self.progress(f"trial {trial.index} ({trial.index + 1}/{total}): {description}")
         self.status.update(trial=trial.index, description=description, phase="setup",
                            phase_ends_s=None)
         if self.ledger is not None:
@@ -181,10 +184,10 @@ class Engine:
             if end.note not in self._notes:
                 self._notes.append(end.note)
             self.recorder.event("engine", status, end.note, trial=trial.index)
-            self.progress(f"trial {trial.index + 1}/{total} {status}: {end.note}")
-            self.status.update(message=f"trial {trial.index + 1} {status}: {end.note}")
-        except RunAborted as exc:
-            self._end(trial, "aborted", str(exc))
+            self.progress(f"trial {trial.index} {status}: {end.note}")
+            self.status.update(message=f"trial {trial.index} {status}: {end.note}")
+        except RunAborted:
+            self._end(trial, "aborted", "the run was stopped at this pause")
             raise
         except DeviceError as exc:
             self._end(trial, "aborted", str(exc))
@@ -365,9 +368,10 @@ class Engine:
     def _pause(self, trial: Trial, reason: str) -> float:
         began = self.clock.now_s
         self._relays_off()
-        self._notes.append(reason)
-        self.recorder.event("engine", "paused", reason, trial=trial.index)
         phase = self.status.phase
+        self._notes.append(reason + (" during the cough sequence (cut short)"
+                                     if phase == "cough" else ""))
+        self.recorder.event("engine", "paused", reason, trial=trial.index)
         self.status.update(phase="paused", message=reason)
         answer = self.ask(reason)
         if answer not in ANSWERS:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +34,7 @@ from .export import (
     write_json_atomic,
     write_table_atomic,
 )
+from .tables import PARTS_DIR
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -149,6 +151,7 @@ def recover(session_dir: str | Path) -> RecoverySummary:
     for name, table in ((PM_NAME, pm), (EVENTS_NAME, events), (TRIALS_NAME, trials)):
         write_table_atomic(table, folder / name)
     _note_recovery(folder, session, summary)
+    shutil.rmtree(folder / PARTS_DIR, ignore_errors=True)  # the run's cache of the tables
     return summary
 
 

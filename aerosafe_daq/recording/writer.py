@@ -141,6 +141,8 @@ class Recorder:
             rows.add(topic, log_ns, data)
         self._event_rows = rows.events
         self._pm_ended = finished_trial_rows(rows.pm, rows.events)  # the rest run again
+        self._order = [r[1] for r in sorted(rows.events, key=lambda r: r[0])
+                       if r[2] == "engine" and r[3] == "trial_start"]
         self._mcap.flush()
         self._file.flush()
         os.fsync(self._file.fileno())
@@ -152,7 +154,6 @@ class Recorder:
             first = json.loads((self.dir / SESSION_NAME).read_text())
         except (OSError, ValueError):
             return self.meta
-        self._order = list(first.get("order") or [])
         runs = list(first.get("runs") or [{"start": first.get("start"),
                                            "clock": first.get("clock")}])
         runs.append({"start": self.meta["start"], "start_ns": start_ns,

@@ -178,9 +178,12 @@ def _read_until(fd: int, needle: bytes, timeout_s: float = 30.0) -> bytes:
         ready, _, _ = select.select([fd], [], [], 0.2)
         if ready:
             try:
-                seen += os.read(fd, 65536)
+                chunk = os.read(fd, 65536)
             except OSError:  # the child closed the terminal
-                break
+                return seen
+            if not chunk:
+                return seen
+            seen += chunk
     return seen
 
 
@@ -201,7 +204,7 @@ def test_ctrl_c_at_a_terminal_asks_and_skip_ends_the_trial_and_the_run_goes_on(p
         os.write(fd, b"\x03")  # Ctrl-C: the terminal sends SIGINT
         _read_until(fd, b"[r]esume, [s]kip trial, [a]bort?")
         os.write(fd, b"s\n")
-        rest = _read_until(fd, b"3 trials done", timeout_s=60)
+        rest = _read_until(fd, b"\x00 the end", timeout_s=60)  # all of it, to the exit
         _, status = os.waitpid(pid, 0)
     finally:
         os.close(fd)
