@@ -256,6 +256,7 @@ def _confirm(simulated: bool):
         return lambda message: print(f"prompt (simulated testbed, going on): {message}")
 
     def ask(message: str) -> None:
-        input(f"{message} [Enter] ")  # the CLI, not a driver, asks the operator
+        # the CLI, not a driver, asks the operator
+        input(f"{message} " if "Enter" in message else f"{message} [Enter] ")
 
     return ask

@@ -215,3 +215,45 @@ def test_ctrl_c_at_a_terminal_asks_and_skip_ends_the_trial_and_the_run_goes_on(p
     answers = recorded.events.query("kind == 'pause answer'")["value"]
     assert list(answers) == ['"skip"']
     assert read_ledger(session / "ledger.jsonl").unfinished([0, 1, 2]) == []  # skip is final
+
+
+def test_a_manual_ac_asks_the_operator_at_the_terminal_and_waits(lab, tmp_path):
+    import pty
+
+    lab.write("devices/manual-ac.yaml", """
+    name: manual-ac
+    sensors: {"*": {driver: sim}}
+    cougher: {rover: {driver: sim, speed: 20 m/s}, fog: {driver: sim},
+              compressor: {driver: sim}}
+    ac: {driver: manual}
+    """)
+    protocol = lab.write("ac.yaml", """
+    name: ac
+    testbed: testbeds/chamber-3x3.yaml
+    devices: devices/manual-ac.yaml
+    defaults: {baseline: 1 s, record: 2 s, settle: {until: none},
+               cough: {count: 1, duration: 0.5 s, fog: 0.5 s}}
+    trials:
+      - trial: {cough_cell: [1, 1], orientation: N, ac: {power: on, fan: low}}
+    """)
+    session = tmp_path / "session"
+    pid, fd = pty.fork()
+    if pid == 0:
+        os.chdir(REPO)
+        os.execv(sys.executable, [sys.executable, "-m", "aerosafe_daq", "run", str(protocol),
+                                  "--out", str(session)])
+    try:
+        _read_until(fd, b"Set the AC: power on, fan low; press Enter when done")
+        asked = time.monotonic()
+        time.sleep(1.0)  # the operator walks to the AC
+        os.write(fd, b"\n")
+        rest = _read_until(fd, b"\x00 the end", timeout_s=60)
+        _, status = os.waitpid(pid, 0)
+    finally:
+        os.close(fd)
+    assert os.waitstatus_to_exitcode(status) == 0, rest[-2000:]
+    events = Session(session).events
+    ac = events[events.source == "ac"]
+    assert list(ac["kind"]) == ["set", "ack"]
+    waited = (ac["time"].iloc[1] - ac["time"].iloc[0]).total_seconds()
+    assert waited >= 0.9 and time.monotonic() - asked >= 1.0  # the run waited for the answer
