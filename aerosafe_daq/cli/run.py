@@ -19,16 +19,12 @@ from pathlib import Path
 import typer
 
 from ..devices.registry import context_for, open_device, profile_roles
-from ..errors import AerosafeError
+from ..orchestrator.engine import EngineError, RunTerminated
 from ..orchestrator.ledger import LEDGER_NAME, Ledger
 from ..protocol import load_protocol
 from .common import ArgumentError, console, reporting
 
 CLOCKS = ("auto", "sim", "real")
-
-
-class RunTerminated(AerosafeError, RuntimeError):
-    """The process was asked to end (SIGTERM)."""
 
 
 def register(root: typer.Typer) -> None:
@@ -97,7 +93,7 @@ def _resumed(session: Path):
 
 
 def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) -> int:
-    from ..orchestrator import Engine, EngineError, RunStatus
+    from ..orchestrator import Engine, RunStatus
     from ..recording import Recorder
     from .display import LiveDisplay, grid_of
 
@@ -149,10 +145,13 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) 
                       f"(trials {', '.join(str(i) for i in todo)})")
             with display if console.is_terminal else contextlib.nullcontext():
                 engine.run()
-        except EngineError as exc:  # an answer to a pause, or a relay that failed
+        except EngineError as exc:  # an answer to a pause, a relay that failed, SIGTERM
             stopped = str(exc)
-        except (KeyboardInterrupt, RunTerminated) as exc:
-            stopped = "ended by SIGTERM" if isinstance(exc, RunTerminated) else "interrupted"
+            if engine is None:  # SIGTERM before the first trial: nothing was recorded
+                print(f"run {stopped} before it started", file=sys.stderr)
+                return 1
+        except KeyboardInterrupt:
+            stopped = "interrupted"
             if engine is None:  # before the first trial: nothing was recorded
                 print(f"run {stopped} before it started", file=sys.stderr)
                 return 1
@@ -215,8 +214,11 @@ def _signals(engine) -> Iterator[None]:
         running.request_pause()
 
     def on_term(signum, frame):
-        relay.all_off()
-        raise RunTerminated("SIGTERM")
+        relay.all_off()  # first of all, wherever the engine is
+        running = engine()
+        if running is None or running.status.phase in ("paused", "prompt"):
+            raise RunTerminated("ended by SIGTERM")  # not started, or waiting for an answer
+        running.request_stop("ended by SIGTERM")  # at its next look, between two steps
 
     if not _main_thread():
         yield

@@ -56,6 +56,10 @@ class RunAborted(EngineError):
     """The run stopped early on the operator's (or an unattended run's) answer to a pause."""
 
 
+class RunTerminated(EngineError):
+    """The process was asked to end (SIGTERM): the trial ends ``interrupted``."""
+
+
 class _TrialEnd(Exception):
     def __init__(self, status: str, note: str):
         super().__init__(note)
@@ -98,6 +102,7 @@ class Engine:
         if self.virtual is None:
             self.virtual = type(self.clock).__name__ == "SimClock"
         self._pause_asked = False
+        self._stop_asked: str | None = None
         self._relay_on: dict[str, bool] = {}
         self._sampling = False
         self._next_tick = 0.0
@@ -111,6 +116,11 @@ class Engine:
     def request_pause(self) -> None:
         """Pause at the next moment the engine looks (safe to call from a signal handler)."""
         self._pause_asked = True
+
+    def request_stop(self, reason: str) -> None:
+        """End the run at the next moment the engine looks, within 0.2 s unless a device
+        call is under way (safe from a signal handler; switch the relays off there first)."""
+        self._stop_asked = reason
 
     def run(self) -> list[TrialOutcome]:
         """Every step of the plan in order; relays are off however it ends."""
@@ -351,7 +361,9 @@ class Engine:
             self.status.update(now_s=now, eta_s=self._eta_rest + left, stale=stale)
 
     def _check(self, trial: Trial) -> float:
-        """Act on a pause request or a silent sensor; the seconds the run stood paused."""
+        """Act on a stop or pause request or a silent sensor; the seconds the run paused."""
+        if self._stop_asked:
+            raise RunTerminated(self._stop_asked)
         if self._pause_asked:
             self._pause_asked = False
             return self._pause(trial, "paused by the operator")
