@@ -15,8 +15,11 @@ What ends a trial early, and what happens then (``docs/running.md``):
   run pauses; the operator answers resume, skip (the trial ends ``skipped``) or abort (the run
   stops; ``--resume`` carries on later);
 - :meth:`Engine.request_pause` (the CLI's Ctrl-C): the same pause and question;
-- a relay that fails, or any other exception, SIGTERM included: every relay off, the trial
-  ends ``interrupted`` or ``aborted``, and the error goes up to the caller.
+- :meth:`Engine.request_stop` (the CLI's SIGTERM, after it switched the relays off itself):
+  the trial ends ``interrupted`` and :class:`RunTerminated` goes up, at the engine's next
+  look (every 0.2 s at most, or when a device call under way returns);
+- a relay that fails, or any other exception: every relay off, the trial ends ``aborted``
+  or ``interrupted``, and the error goes up to the caller.
 
 Whatever happens every relay is off when :meth:`Engine.run` returns or raises, and the
 ledger says which trials ended how, so ``aerosafe run --resume`` runs the rest.
