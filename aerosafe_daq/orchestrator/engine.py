@@ -30,7 +30,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -258,6 +258,9 @@ class Engine:
 
     def _goto(self, agent: str, cell: tuple[int, int], heading: str) -> None:
         pose = self._device(f"{agent}.rover").goto(cell, heading)
+        if pose.x_m is None or pose.y_m is None:  # a rover that knows only its cell
+            x_m, y_m = self.plan.testbed.cell_center_m(tuple(pose.cell))
+            pose = replace(pose, x_m=x_m, y_m=y_m)
         self.recorder.pose(agent, pose)
 
     # ---- baseline, cough sequence, record ----------------------------------------------------

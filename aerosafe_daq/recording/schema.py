@@ -9,11 +9,12 @@ dependency).
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
 import numpy as np
 
-from ..devices.base import PM_FIELDS, AudioBlock
+from ..devices.base import PM_FIELDS, AudioBlock, Pose
 
 AUDIO_ENCODING = "x-aerosafe-pcm"
 """Message encoding of ``/audio/<mic>``: u32 LE header length, JSON header, int16 LE PCM."""
@@ -29,12 +30,38 @@ EVENT_SCHEMA = {"type": "object", "title": "aerosafe.Event",
                                "value": {}, "trial": {"type": ["integer", "null"]},
                                "host_ns": _INT},
                 "required": ["source", "kind", "value"]}
-POSE_SCHEMA = {"type": "object", "title": "aerosafe.Pose",
-               "properties": {"cell": {"type": "array", "items": _INT},
-                              "heading": {"type": "string"}, "moving": {"type": "boolean"},
-                              "x_m": {"type": ["number", "null"]},
-                              "y_m": {"type": ["number", "null"]}, "host_ns": _INT},
-               "required": ["cell", "heading", "host_ns"]}
+_XYZ = {"type": "object", "properties": {k: _NUM for k in "xyz"}}
+POSE_SCHEMA = {
+    "type": "object", "title": "foxglove.PoseInFrame",
+    "description": "A rover's pose: Foxglove's PoseInFrame (frame 'testbed': x east, y north, "
+                   "metres from the south-west corner; yaw from the heading), plus its grid "
+                   "cell and heading.",
+    "properties": {"timestamp": {"type": "object", "properties": {"sec": _INT, "nsec": _INT}},
+                   "frame_id": {"type": "string"},
+                   "pose": {"type": "object", "properties": {
+                       "position": _XYZ,
+                       "orientation": {"type": "object",
+                                       "properties": {k: _NUM for k in "xyzw"}}}},
+                   "cell": {"type": "array", "items": _INT},
+                   "heading": {"type": "string"}, "moving": {"type": "boolean"},
+                   "x_m": {"type": ["number", "null"]},
+                   "y_m": {"type": ["number", "null"]}, "host_ns": _INT},
+    "required": ["timestamp", "frame_id", "pose", "cell", "heading", "host_ns"]}
+YAW_RAD = {"E": 0.0, "N": math.pi / 2, "W": math.pi, "S": -math.pi / 2}
+
+
+def pose_message(pose: Pose, log_ns: int, host_ns: int) -> dict[str, Any]:
+    """The ``/pose/<agent>`` message of ``pose``, stamped ``log_ns`` (session epoch)."""
+    half = YAW_RAD.get(pose.heading[:1].upper(), 0.0) / 2  # "N" or "north"
+    return {"timestamp": {"sec": log_ns // 1_000_000_000, "nsec": log_ns % 1_000_000_000},
+            "frame_id": "testbed",
+            "pose": {"position": {"x": pose.x_m or 0.0, "y": pose.y_m or 0.0, "z": 0.0},
+                     "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(half),
+                                     "w": math.cos(half)}},
+            "cell": list(pose.cell), "heading": pose.heading, "moving": pose.moving,
+            "x_m": pose.x_m, "y_m": pose.y_m, "host_ns": int(host_ns)}
+
+
 AUDIO_SCHEMA = {"type": "object", "title": "aerosafe.AudioBlockHeader",
                 "description": "Header of an x-aerosafe-pcm message; PCM follows it.",
                 "properties": {"adc_ns": _INT, "first_frame": _INT, "overflow": {},

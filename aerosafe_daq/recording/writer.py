@@ -41,7 +41,7 @@ from .export import (
     write_json_atomic,
 )
 from .salvage import Rows, messages_of, previous_recording
-from .schema import AUDIO_ENCODING, SCHEMAS, decode_audio, encode_audio
+from .schema import AUDIO_ENCODING, SCHEMAS, decode_audio, encode_audio, pose_message
 from .tables import SessionTables
 
 _STOP = object()
@@ -355,9 +355,8 @@ class Recorder:
 
         elif kind == "pose":
             _, agent, p, host_ns = item
-            body = {"cell": list(p.cell), "heading": p.heading, "moving": p.moving,
-                    "x_m": p.x_m, "y_m": p.y_m, "host_ns": int(host_ns)}
-            self._add("pose", f"/pose/{agent}", self.epoch_ns(host_ns), host_ns, _json(body))
+            log = self.epoch_ns(host_ns)
+            self._add("pose", f"/pose/{agent}", log, host_ns, _json(pose_message(p, log, host_ns)))
         elif kind == "export":
             snap = item[1]
             try:

@@ -53,6 +53,11 @@ def test_quickstart_runs_on_the_sim_into_a_session(tmp_path):
     assert list(relays[relays.trial == 0]["kind"]) == ["on", "off", "on", "off"]
     assert set(events[events.source == "engine"]["kind"]) >= {"trial_start", "cough",
                                                               "trial_end"}
+    pose = next(session.messages("/pose/cougher")).data  # trial 0: cell [1, 1], facing N
+    assert pose["cell"] == [1, 1] and pose["heading"] == "N"
+    x, y = plan.testbed.cell_center_m((1, 1))
+    assert (pose["pose"]["position"]["x"], pose["pose"]["position"]["y"]) == (x, y)
+    assert np.isclose(pose["pose"]["orientation"]["z"], np.sin(np.pi / 4))  # yaw 90 deg: north
 
 
 class SensorThatDies:

@@ -227,8 +227,15 @@ def test_events_and_poses_round_trip(tmp_path, clock):
     assert outside.trial.isna().all()
     msgs = [m.data for m in s.messages("/events") if m.data["source"] == "cougher.fog"]
     assert [m["value"] for m in msgs] == values
-    pose = next(s.messages("/pose/cougher")).data
+    message = next(s.messages("/pose/cougher"))
+    pose = message.data
     assert pose["cell"] == [1, 2] and pose["moving"] is True and pose["x_m"] == 0.5
+    # also a Foxglove PoseInFrame, so the rovers show in its 3D panel
+    assert pose["frame_id"] == "testbed" and pose["pose"]["position"]["x"] == 0.5
+    stamp = pose["timestamp"]
+    assert stamp["sec"] * 1_000_000_000 + stamp["nsec"] == message.log_time
+    q = pose["pose"]["orientation"]
+    assert abs(q["z"] ** 2 + q["w"] ** 2 - 1) < 1e-12
     times = [m.log_time for m in s.messages("/events")]
     assert times == sorted(times) and s.events.time.is_monotonic_increasing
 
