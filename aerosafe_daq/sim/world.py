@@ -45,7 +45,8 @@ FOG_OUTPUT_UG_PER_S = 1000.0   # aerosol the fog machine loads into the tube per
 MOUTH_HEIGHT_M = 1.2
 RELAYS = {"cougher.fog": "fog", "cougher.compressor": "compressor"}
 """The cough emulator's relays in the world, by device role."""
-GONE = 1e-9                    # a puff with less than this share left is dropped
+SPENT_UG_M3 = 1e-4             # a puff whose densest voxel holds less is dropped
+PRUNE_EVERY_S = 30.0           # how often spent puffs are looked for (simulated seconds)
 
 _CACHE: OrderedDict[tuple, Transport] = OrderedDict()
 _CACHE_SIZE = 24
@@ -116,6 +117,7 @@ class World:
         self.tracers = np.zeros((0, 0))
         self.events: list[tuple[float, str, str]] = []
         self._t = self.clock.now_s
+        self._next_prune_s = self._t
         self._lock = threading.RLock()  # sensor loops read while the engine drives
         self._fingerprint = sha256(self.testbed.model_dump_json().encode()).hexdigest()
         self.sensor_ids = [s.id for s in self.testbed.sensors]
@@ -277,12 +279,22 @@ class World:
             self._t += self.dt_s
 
     def _drop_spent(self) -> None:
-        if self.tracers.shape[1] < 4:
+        """Forget the puffs whose densest voxel holds less than :data:`SPENT_UG_M3`: a
+        thousandth of the SPS30's resolution, so no reading can change, while every tracer
+        kept costs a transport product per step (a long sweep leaves dozens behind)."""
+        if self._t < self._next_prune_s or not self.tracers.size:
             return
-        alive = self.tracers.sum(axis=0) > GONE
+        self._next_prune_s = self._t + PRUNE_EVERY_S
+        peak_share = self.tracers.max(axis=0) / self.room.voxel_m3
+        mass = np.array([float(r.particles @ (r.aerosol.survival(self._t - r.time_s)
+                                              * r.aerosol.particle_mass_ug))
+                         for r in self.releases])
+        alive = (peak_share * mass > SPENT_UG_M3) | (self._t - np.array(
+            [r.time_s for r in self.releases]) < PRUNE_EVERY_S)
         if not alive.all():
-            self.tracers = self.tracers[:, alive]
+            self.tracers = np.ascontiguousarray(self.tracers[:, alive])
             self.releases = [r for r, a in zip(self.releases, alive, strict=True) if a]
+            self._changes += 1
 
     # ---- what the sensors see --------------------------------------------------------------
     @_locked

@@ -174,3 +174,28 @@ def test_the_cough_puff_reaches_about_two_metres():
     assert 1.0 <= Puff(0.0018, 0.95, 1.0).reach_m <= 2.5
     assert 1.0 <= Puff(0.0024, 0.95, 1.0).reach_m <= 2.5
     assert N_BINS == 5
+
+
+def test_spent_puffs_are_forgotten_without_changing_what_a_sensor_sees(monkeypatch):
+    """A long sweep releases a puff per trial; one that has decayed below a thousandth of the
+    SPS30's resolution everywhere is dropped (each kept puff costs every transport step)."""
+    from aerosafe_daq.sim import world as world_module
+
+    def sweep(spent_ug_m3):
+        monkeypatch.setattr(world_module, "SPENT_UG_M3", spent_ug_m3)
+        world = World(CHAMBER, resolution_m=0.3)
+        world.set_ac(True, "high")
+        world.place("cougher", (1, 1), "N")
+        kept, truth = [], []
+        for _ in range(12):  # a puff every 20 simulated minutes, 4 hours
+            world.release(Puff(0.0025, 0.95, 3000.0))
+            world.clock.advance(20 * 60)
+            kept.append(len(world.releases))
+            truth.append(world.bins_at_sensors()[1].sum(axis=1))  # true mass, ug/m3
+        return kept, np.array(truth)
+
+    spent = world_module.SPENT_UG_M3
+    kept_all, truth_all = sweep(0.0)
+    kept, truth = sweep(spent)
+    assert kept_all[-1] == 12 and max(kept) <= 4  # without pruning every puff stays
+    assert np.abs(truth - truth_all).max() < 1e-3  # what the sensors see does not change
