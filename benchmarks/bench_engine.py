@@ -8,7 +8,9 @@ is reported for the engine alone (from the first trial's start to the last one's
 process's own log) so start-up cost is visible.
 
 Prints one JSON object. Target (issue: the engine and recorder): >= 100x real time end to
-end, recording included.
+end, recording included. By default the quickstart (3 trials; start-up and flow fields weigh
+most) and multi-cough (24 trials, about 9 simulated hours); name other protocols to run them
+instead, e.g. ``protocols/grid-sweep.yaml`` (396 trials, about 118 simulated hours, 15 min).
 """
 
 from __future__ import annotations
