@@ -11,7 +11,10 @@
   each release becomes a trial, with ``t`` in seconds from it.
 
 Every reader returns an :class:`ImportedLog` whose ``pm`` has the pm table's columns
-(``session, trial, sensor, time, t, pm1_0 ... typical_size``; ug/m3, #/cm3, um; ``time`` UTC).
+(``session, trial, sensor, time, t, pm1_0 ... typical_size``; ug/m3, #/cm3, um; ``time`` UTC;
+``session`` the file's stem). For EDF and CSV, trial ``k`` holds the samples from ``pre_s``
+(120 s) before its release (``t >= -pre_s``) to ``pre_s`` before the next one; samples before
+the first trial's window are left out, and a log with no release is trial 0 with ``t`` NaN.
 """
 
 from __future__ import annotations
