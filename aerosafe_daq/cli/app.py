@@ -8,6 +8,7 @@ from .. import __version__
 from . import agent as agent_commands
 from . import devices as devices_commands
 from . import plan as plan_commands
+from . import residence as residence_commands
 from . import run as run_commands
 from . import session as session_commands
 from . import sim as sim_commands
@@ -43,6 +44,7 @@ sim_commands.register(app)
 devices_commands.register(app)
 agent_commands.register(app)
 session_commands.register(app)
+residence_commands.register(app)
 
 
 def main() -> None:

@@ -1,0 +1,122 @@
+"""``aerosafe analyze``, ``aerosafe cadr`` and ``aerosafe report``: residence time from PM data.
+
+Each reads a session folder or a single PM file (our Parquet, a Sensirion ControlCenter EDF
+log, a CSV log); logs without events get their releases found automatically, each becoming
+a trial.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from ..devices.base import PM_FIELDS
+from .common import ArgumentError, console, reporting
+
+RESIDENCE_NAME = "residence.parquet"
+MASS_FIELDS = ("pm1_0", "pm2_5", "pm4_0", "pm10")
+
+
+def register(root: typer.Typer) -> None:
+    root.command("analyze")(analyze)
+    root.command("cadr")(cadr)
+    root.command("report")(report)
+
+
+def analyze(
+    source: Path = typer.Argument(..., help="A session folder, or one PM file (.parquet, "
+                                  ".edf, .csv)."),
+    size: str = typer.Option("pm2_5", help=f"Which mass size: {', '.join(MASS_FIELDS)}."),
+    out: Path | None = typer.Option(None, help="Where residence.parquet goes (default: the "
+                                    "session folder, or beside the file)."),
+) -> None:
+    """Baseline, peak, MRT, first moment, tau and decay rate per trial and sensor."""
+    with reporting():
+        result, path = _analyze(source, size, out)
+    _print_tables(result, size)
+    print(f"wrote {path} ({len(result)} rows)")
+
+
+def _analyze(source: Path, size: str, out: Path | None):
+    import pyarrow as pa
+
+    from ..recording.export import write_table_atomic
+    from ..residence.analyze import analyze_pm
+    from ..residence.importers import read_pm
+
+    if size not in MASS_FIELDS:
+        raise ArgumentError(f"--size {size!r}: use one of {', '.join(MASS_FIELDS)}")
+    log = read_pm(source)
+    result = analyze_pm(log.pm, size=size)
+    result.attrs = {}
+    path = out or (source / RESIDENCE_NAME if source.is_dir()
+                   else source.with_name(f"{source.stem}.residence.parquet"))
+    write_table_atomic(pa.Table.from_pandas(result, preserve_index=False), path)
+    return result, path
+
+
+def _print_tables(result, size: str) -> None:
+    for trial, rows in result.groupby("trial", sort=True):
+        table = Table(title=f"trial {trial}: {size.replace('_', '.').upper()}",
+                      title_justify="left")
+        for name in ("sensor", "baseline", "noise", "peak", "t peak s", "MRT s", "t mean s",
+                     "tau s", "k /h", "returned"):
+            table.add_column(name, justify="left" if name == "sensor" else "right")
+        for r in rows.itertuples():
+            table.add_row(str(r.sensor), _num(r.baseline, 1), _num(r.noise, 2), _num(r.peak, 1),
+                          _num(r.t_peak_s, 0), _num(r.mrt_s, 0), _num(r.t_mean_s, 0),
+                          _num(r.tau_s, 0), _num(r.decay_per_h, 1),
+                          "yes" if r.returned else "no")
+        console.print(table)
+
+
+def _num(value, digits: int) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return f"{value:.{digits}f}"
+
+
+def cadr(
+    natural: Path = typer.Option(..., "--natural", help="A natural-decay log (no purifier)."),
+    with_: Path = typer.Option(..., "--with", help="A decay log with the purifier running."),
+    volume: float = typer.Option(..., "--volume", help="Room volume, m3."),
+    size: str = typer.Option("pm2_5", help=f"Which mass size: {', '.join(MASS_FIELDS)}."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Clean-air delivery rate, AHAM style: CADR = V (k_with - k_natural)."""
+    with reporting():
+        from ..residence.cadr import cadr as compute
+        from ..residence.importers import read_pm
+
+        if volume <= 0:
+            raise ArgumentError(f"--volume {volume:g}: a room volume is positive (m3)")
+        if size not in PM_FIELDS[:4]:
+            raise ArgumentError(f"--size {size!r}: use one of {', '.join(MASS_FIELDS)}")
+        result = compute(read_pm(natural), read_pm(with_), volume, size=size).to_dict()
+    if as_json:
+        print(json.dumps(result, indent=2))
+        return
+    print(f"CADR {result['cadr_m3_per_h']:.0f} +- {result['cadr_uncertainty_m3_per_h']:.0f} "
+          f"m3/h ({result['cadr_cfm']:.0f} cfm): k with {result['k_with_per_h']:.2f} /h, "
+          f"natural {result['k_natural_per_h']:.2f} /h, V {volume:g} m3")
+
+
+def report(
+    source: Path = typer.Argument(..., help="A session folder, or one PM file."),
+    size: str = typer.Option("pm2_5", help=f"Which mass size: {', '.join(MASS_FIELDS)}."),
+    out: Path | None = typer.Option(None, help="Folder for the figures and report.md "
+                                    "(default: SESSION/report)."),
+) -> None:
+    """A PNG per trial (curves, baseline band, MRT marker, room mean) and a Markdown table."""
+    with reporting():
+        from ..residence.importers import read_pm
+        from ..viz.residence import write_report
+
+        result, _ = _analyze(source, size, None)
+        folder = out or ((source if source.is_dir() else source.parent) / "report")
+        written = write_report(read_pm(source).pm, result, folder, size=size)
+    print(f"wrote {len(written) - 1} figure(s) and {written[-1]}")
