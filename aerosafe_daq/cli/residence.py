@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 
 import typer
@@ -50,8 +51,12 @@ def _analyze(source: Path, size: str, out: Path | None):
 
     if size not in MASS_FIELDS:
         raise ArgumentError(f"--size {size!r}: use one of {', '.join(MASS_FIELDS)}")
+    _exists(source)
     log = read_pm(source)
     result = analyze_pm(log.pm, size=size)
+    if result.empty:
+        raise ArgumentError(f"{source}: no trial to analyse: no cough recorded, and no release "
+                            "found in the log (a rise of at least 10 ug/m3 within 30 s)")
     result.attrs = {}
     path = out or (source / RESIDENCE_NAME if source.is_dir()
                    else source.with_name(f"{source.stem}.residence.parquet"))
@@ -72,6 +77,11 @@ def _print_tables(result, size: str) -> None:
                           _num(r.tau_s, 0), _num(r.decay_per_h, 1),
                           "yes" if r.returned else "no")
         console.print(table)
+
+
+def _exists(path: Path) -> None:
+    if not path.exists():
+        raise ArgumentError(f"{path}: no such file or folder")
 
 
 def _num(value, digits: int) -> str:
@@ -96,7 +106,12 @@ def cadr(
             raise ArgumentError(f"--volume {volume:g}: a room volume is positive (m3)")
         if size not in PM_FIELDS[:4]:
             raise ArgumentError(f"--size {size!r}: use one of {', '.join(MASS_FIELDS)}")
+        _exists(natural)
+        _exists(with_)
         result = compute(read_pm(natural), read_pm(with_), volume, size=size).to_dict()
+    if result["cadr_m3_per_h"] <= 0:
+        print("warning: the decay with the purifier is not faster than the natural one: "
+              "are --natural and --with swapped?", file=sys.stderr)
     if as_json:
         print(json.dumps(result, indent=2))
         return

@@ -37,7 +37,8 @@ def write_report(pm: pd.DataFrame, result: pd.DataFrame, folder: Path, *,
         ax.plot(mean.index, mean.values, color="black", lw=2.0, label="room mean")
         if "room" in metrics.index:
             room = metrics.loc["room"]
-            delta = max(delta_sd * float(room["noise"]), delta_floor)
+            delta = (float(room["delta"]) if "delta" in metrics.columns  # the analysis's own
+                     else max(delta_sd * float(room["noise"]), delta_floor))
             ax.axhspan(max(room["baseline"] - delta, 0.1), room["baseline"] + delta,
                        color="grey", alpha=0.2, label="baseline +- delta (room)")
             _mark(ax, metrics, "room", mean.rename(size).reset_index(), size, "black")

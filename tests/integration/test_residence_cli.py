@@ -77,3 +77,25 @@ def test_cadr_of_a_missing_file_is_one_line(tmp_path):
                                       "--with", str(tmp_path / "nope.csv"), "--volume", "4"])
     assert result.exit_code == 2 and "nope.csv" in result.output
     assert "Traceback" not in result.output
+
+
+def test_analyze_a_log_without_a_release_says_so(tmp_path):
+    header = (REAL / "20220804_ACH_vd.csv").read_text().splitlines()[0]
+    columns = header.split(",")
+    rows = [",".join("3" if c != "time" else str(i) for c in columns) for i in range(600)]
+    flat = tmp_path / "flat.csv"
+    flat.write_text("\n".join([header, *rows]) + "\n")
+    result = CliRunner().invoke(app, ["analyze", str(flat)])
+    assert result.exit_code == 2 and "no release found" in result.output
+
+
+def test_analyze_a_missing_path_says_so(tmp_path):
+    result = CliRunner().invoke(app, ["analyze", str(tmp_path / "nope")])
+    assert result.exit_code == 2 and "no such file or folder" in result.output
+
+
+def test_cadr_with_the_logs_swapped_warns():
+    result = CliRunner().invoke(app, ["cadr", "--with", str(REAL / "20220804_ACH_vd.csv"),
+                                      "--natural", str(REAL / "20220804b_Levoit400s_4_spd.csv"),
+                                      "--volume", "4.154"])
+    assert result.exit_code == 0 and "swapped?" in result.output

@@ -44,7 +44,7 @@ def test_the_fourteen_levoit_runs_are_all_there():
     assert (DATA / "LICENSE").is_file()
 
 
-def test_cadr_of_a_core_400s_is_within_15_percent_of_its_rating_in_12_of_14_runs(natural,
+def test_cadr_of_a_core_400s_is_within_15_percent_of_its_rating_in_at_least_12_of_14_runs(natural,
                                                                                   levoit):
     results = {run: cadr(natural, log, VOLUME_M3) for run, log in levoit.items()}
     close = [run for run, r in results.items()
