@@ -28,6 +28,7 @@ ledger says which trials ended how, so ``aerosafe run --resume`` runs the rest.
 from __future__ import annotations
 
 import contextlib
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -47,6 +48,9 @@ SETUP_ROLES = ("cougher.rover", "purifier.rover", "purifier.fan", "ac")
 ANSWERS = ("resume", "skip", "abort")
 STALE_S = 2.5
 """A sensor without a reading for this long shows as silent on the live display."""
+GIL_SWITCH_S = 0.0005
+"""In real time, how long another thread (a sensor loop, the recorder) may hold the GIL
+before the engine's thread gets it back (Python's default is 5 ms, the relay-edge budget)."""
 SPIN_S = 0.002
 """In real time, the last part of a wait before a relay edge is spent polling the clock."""
 
@@ -140,6 +144,9 @@ class Engine:
         self.outcomes: list[TrialOutcome] = []
         outcomes = self.outcomes
         mic = self.devices.get("microphone")
+        switch = sys.getswitchinterval()
+        if not self.virtual:  # a relay edge waits for the GIL at most this long, not 5 ms
+            sys.setswitchinterval(GIL_SWITCH_S)
         try:
             self._acq.start()
             if mic is not None:
@@ -163,6 +170,7 @@ class Engine:
                 with contextlib.suppress(DeviceError):
                     mic.stop()
             self._acq.stop()
+            sys.setswitchinterval(switch)
             self.status.update(phase="done", trial=None, phase_ends_s=None)
         return outcomes
 
