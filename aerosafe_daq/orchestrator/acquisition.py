@@ -92,9 +92,11 @@ class Acquisition:
             return [v for t, v in self.sensors[sensor].readings if since_s <= t < until_s]
 
     def latest(self) -> dict[str, float]:
-        """The newest PM2.5 of each sensor that has read in this trial."""
+        """The newest PM2.5 of each sensor that has read in this trial (an excused, silent
+        sensor's last value is left out: it would hold the settle rule up)."""
         with self._lock:
-            return {s: st.readings[-1][1] for s, st in self.sensors.items() if st.readings}
+            return {s: st.readings[-1][1] for s, st in self.sensors.items()
+                    if st.readings and not st.excused}
 
     def silent(self) -> list[tuple[str, float, str | None]]:
         """Sensors silent for longer than their limit: ``(sensor, seconds, last error)``."""

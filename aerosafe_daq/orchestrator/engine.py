@@ -216,17 +216,19 @@ class Engine:
         except BaseException as exc:  # SIGTERM, Ctrl-C twice, a bug: end the trial, go up
             self._end(trial, "interrupted", f"{type(exc).__name__}: {exc}".rstrip(": "))
             raise
-        note = "; ".join(self._notes)
-        self._end(trial, status, note)
+        note = self._end(trial, status)
         return TrialOutcome(trial.index, status, settle_s, note)
 
-    def _end(self, trial: Trial, status: str, note: str) -> None:
+    def _end(self, trial: Trial, status: str, why: str = "") -> str:
+        """End the trial in the recorder and the ledger; its note (what happened on the way,
+        then ``why`` it ended, once each)."""
         self._relays_off()
         self._sampling = False
-        note = "; ".join([*self._notes, note] if note not in self._notes else self._notes)
+        note = "; ".join([*self._notes, *([why] if why and why not in self._notes else [])])
         self.recorder.end_trial(trial.index, status, conditions={"note": note} if note else None)
         if self.ledger is not None:
             self.ledger.trial_end(trial.index, status, note)
+        return note
 
     def _device(self, role: str) -> Any:
         device = self.devices.get(role)

@@ -157,3 +157,31 @@ def test_the_grid_sweep_runs_every_planned_trial_with_its_conditions(tmp_path):
             assert pd.isna(row.purifier_row)
     pm = Session(tmp_path / "s").pm
     assert pm.groupby("trial")["sensor"].nunique().eq(9).all()
+
+
+def test_resume_at_a_silent_sensor_goes_on_without_it_and_the_note_says_so_once(tmp_path):
+    from aerosafe_daq.devices.registry import DeviceContext, open_device, profile_roles
+    from aerosafe_daq.orchestrator import Engine
+    from aerosafe_daq.recording import Recorder
+    from aerosafe_daq.sim.world import World
+
+    plan = load_protocol(PROTOCOLS / "quickstart.yaml")
+    plan.steps = plan.steps[:1]
+    world = World(plan.testbed, resolution_m=0.2)
+    context = DeviceContext(clock=world.clock, world=world)
+    devices = {role: open_device(role, entry, context)
+               for role, entry in profile_roles(plan.profile, world.sensor_ids)}
+    for device in devices.values():
+        device.connect()
+    devices["sensors.pm-11"] = SensorThatDies(devices["sensors.pm-11"], world)
+    asked = []
+    with Recorder(tmp_path / "s", clock=world.clock) as recorder:
+        engine = Engine(plan, devices, world.clock, recorder, world=world,
+                        ask=lambda reason: asked.append(reason) or "resume")
+        outcomes = engine.run()
+    assert len(asked) == 1 and "pm-11 silent" in asked[0]  # excused for the rest of the trial
+    assert outcomes[0].status == "done"
+    note = Session(tmp_path / "s").trials["note"].iloc[0]
+    assert note == outcomes[0].note and note.count("pm-11 silent") == 1
+    pm = Session(tmp_path / "s").pm
+    assert pm[pm.sensor != "pm-11"]["t"].max() >= 180  # the others recorded the whole trial
