@@ -8,18 +8,18 @@ a trial.
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 
 import typer
 from rich.table import Table
 
-from ..devices.base import PM_FIELDS
 from .common import ArgumentError, console, reporting
 
 RESIDENCE_NAME = "residence.parquet"
 MASS_FIELDS = ("pm1_0", "pm2_5", "pm4_0", "pm10")
+_CELLS = (("baseline", 1), ("noise", 2), ("peak", 1), ("t_peak_s", 0), ("mrt_s", 0),
+          ("t_mean_s", 0), ("tau_s", 0), ("decay_per_h", 1))
 
 
 def register(root: typer.Typer) -> None:
@@ -37,12 +37,13 @@ def analyze(
 ) -> None:
     """Baseline, peak, MRT, first moment, tau and decay rate per trial and sensor."""
     with reporting():
-        result, path = _analyze(source, size, out)
+        _, result, path = _analyze(source, size, out)
     _print_tables(result, size)
     print(f"wrote {path} ({len(result)} rows)")
 
 
 def _analyze(source: Path, size: str, out: Path | None):
+    """The imported log, its residence table, and where the table was written."""
     import pyarrow as pa
 
     from ..recording.export import write_table_atomic
@@ -61,10 +62,12 @@ def _analyze(source: Path, size: str, out: Path | None):
     path = out or (source / RESIDENCE_NAME if source.is_dir()
                    else source.with_name(f"{source.stem}.residence.parquet"))
     write_table_atomic(pa.Table.from_pandas(result, preserve_index=False), path)
-    return result, path
+    return log, result, path
 
 
 def _print_tables(result, size: str) -> None:
+    from ..viz.residence import fmt_number
+
     for trial, rows in result.groupby("trial", sort=True):
         table = Table(title=f"trial {trial}: {size.replace('_', '.').upper()}",
                       title_justify="left")
@@ -72,22 +75,14 @@ def _print_tables(result, size: str) -> None:
                      "tau s", "k /h", "returned"):
             table.add_column(name, justify="left" if name == "sensor" else "right")
         for r in rows.itertuples():
-            table.add_row(str(r.sensor), _num(r.baseline, 1), _num(r.noise, 2), _num(r.peak, 1),
-                          _num(r.t_peak_s, 0), _num(r.mrt_s, 0), _num(r.t_mean_s, 0),
-                          _num(r.tau_s, 0), _num(r.decay_per_h, 1),
-                          "yes" if r.returned else "no")
+            cells = [fmt_number(getattr(r, field), digits) for field, digits in _CELLS]
+            table.add_row(str(r.sensor), *cells, "yes" if r.returned else "no")
         console.print(table)
 
 
 def _exists(path: Path) -> None:
     if not path.exists():
         raise ArgumentError(f"{path}: no such file or folder")
-
-
-def _num(value, digits: int) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "-"
-    return f"{value:.{digits}f}"
 
 
 def cadr(
@@ -104,7 +99,7 @@ def cadr(
 
         if volume <= 0:
             raise ArgumentError(f"--volume {volume:g}: a room volume is positive (m3)")
-        if size not in PM_FIELDS[:4]:
+        if size not in MASS_FIELDS:
             raise ArgumentError(f"--size {size!r}: use one of {', '.join(MASS_FIELDS)}")
         _exists(natural)
         _exists(with_)
@@ -128,10 +123,9 @@ def report(
 ) -> None:
     """A PNG per trial (curves, baseline band, MRT marker, room mean) and a Markdown table."""
     with reporting():
-        from ..residence.importers import read_pm
         from ..viz.residence import write_report
 
-        result, _ = _analyze(source, size, None)
+        log, result, _ = _analyze(source, size, None)
         folder = out or ((source if source.is_dir() else source.parent) / "report")
-        written = write_report(read_pm(source).pm, result, folder, size=size)
+        written = write_report(log.pm, result, folder, size=size)
     print(f"wrote {len(written) - 1} figure(s) and {written[-1]}")

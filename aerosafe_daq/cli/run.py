@@ -11,6 +11,7 @@ import contextlib
 import json
 import signal
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import replace
@@ -110,9 +111,8 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) 
     if not resume and (session / LEDGER_NAME).exists():
         raise ArgumentError(f"{session} already holds a session: resume it with "
                             f"aerosafe run --resume {session}, or choose another --out")
-    ledger_state = (Ledger(session).state if (session / LEDGER_NAME).exists() else None)
-    todo = (ledger_state.unfinished([t.index for t in plan.trials]) if ledger_state
-            else [t.index for t in plan.trials])
+    ledger = Ledger(session)  # writes nothing until the run starts
+    todo = ledger.state.unfinished([t.index for t in plan.trials])
     if resume and not todo:
         print(f"session {session}: every trial is done or skipped; nothing to resume")
         return 0
@@ -133,7 +133,6 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) 
                     "realised_order": [t.index for t in plan.trials]}
             recorder = stack.enter_context(Recorder(session, meta=meta, clock=clock,
                                                     resume=resume))
-            ledger = Ledger(session)
             ledger.run(resume=resume, trials=todo)
             limits = {role.partition(".")[2]: float(getattr(entry, "silent_limit", 10.0))
                       for role, entry in roles if role.startswith("sensors.")}
@@ -220,7 +219,7 @@ def _signals(engine) -> Iterator[None]:
             raise RunTerminated("ended by SIGTERM")  # not started, or waiting for an answer
         running.request_stop("ended by SIGTERM")  # at its next look, between two steps
 
-    if not _main_thread():
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
     old = signal.signal(signal.SIGINT, on_int), signal.signal(signal.SIGTERM, on_term)
@@ -229,12 +228,6 @@ def _signals(engine) -> Iterator[None]:
     finally:
         signal.signal(signal.SIGINT, old[0])
         signal.signal(signal.SIGTERM, old[1])
-
-
-def _main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
 
 
 def _ask(reason: str) -> str:

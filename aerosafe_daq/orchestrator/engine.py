@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from ..clock import SimClock
 from ..devices.base import DeviceError, PmSample
 from ..errors import AerosafeError
 from ..protocol.estimate import estimate
@@ -98,8 +99,7 @@ class Engine:
     ledger: Ledger | None = None
     status: RunStatus = field(default_factory=RunStatus)
     virtual: bool | None = None
-    """True on the simulated clock; by default, whether the clock has ``advance`` and no
-    real-time ``time_ns`` (any SimClock)."""
+    """True on the simulated clock; by default, whether the clock is a SimClock."""
     silent_limits: dict[str, float] = field(default_factory=dict)
     """Per sensor id, seconds without a reading before the run pauses (default 10 s)."""
     only: list[int] | None = None
@@ -107,7 +107,7 @@ class Engine:
 
     def __post_init__(self) -> None:
         if self.virtual is None:
-            self.virtual = type(self.clock).__name__ == "SimClock"
+            self.virtual = isinstance(self.clock, SimClock)
         self._pause_asked = False
         self._stop_asked: str | None = None
         self._relay_on: dict[str, bool] = {}
@@ -139,10 +139,9 @@ class Engine:
                                 on_error=self._on_sensor_error)
         self.status.update(trials_total=len(self.plan.trials), virtual=self.virtual,
                            trials_done=len(self.plan.trials) - len(todo), now_s=self.clock.now_s)
-        self._began, self._eta_rest = self.clock.now_s, 0.0
+        self._began = self.clock.now_s
         self._update_eta(todo)
-        self.outcomes: list[TrialOutcome] = []
-        outcomes = self.outcomes
+        self.outcomes = []
         mic = self.devices.get("microphone")
         switch = sys.getswitchinterval()
         if not self.virtual:  # a relay edge waits for the GIL at most this long, not 5 ms
@@ -154,13 +153,12 @@ class Engine:
             for step in self.plan.steps:
                 if isinstance(step, Prompt):
                     if step.before_trial in todo or (step.before_trial >= len(self.plan.trials)
-                                                     and outcomes):
+                                                     and self.outcomes):
                         self._prompt(step)
                     continue
                 if step.index not in todo:
                     continue
-                outcome = self._trial(step)
-                outcomes.append(outcome)
+                self.outcomes.append(self._trial(step))
                 todo.discard(step.index)
                 self.status.update(trial=None, trials_done=self.status.trials_done + 1)
                 self._update_eta(todo)
@@ -172,7 +170,7 @@ class Engine:
             self._acq.stop()
             sys.setswitchinterval(switch)
             self.status.update(phase="done", trial=None, phase_ends_s=None)
-        return outcomes
+        return self.outcomes
 
     def _prompt(self, step: Prompt) -> None:
         self.status.update(phase="prompt", phase_ends_s=None, message=step.text)
@@ -361,15 +359,13 @@ class Engine:
                     step = min(step, self._next_tick - now)
                 self.clock.sleep(step)
             else:
-                wait = when_s - now
-                if wait > 0.2:
-                    self.clock.sleep(0.2 if not precise or wait > 0.2 + SPIN_S else wait - SPIN_S)
-                elif precise and wait > SPIN_S:
-                    self.clock.sleep(wait - SPIN_S)
-                elif precise:
-                    time.sleep(0)  # the last SPIN_S: poll the clock
+                wait = when_s - now  # in steps of at most 0.2 s, to notice a pause or stop
+                if not precise:
+                    self.clock.sleep(min(wait, 0.2))
+                elif wait > SPIN_S:
+                    self.clock.sleep(min(wait - SPIN_S, 0.2))
                 else:
-                    self.clock.sleep(wait)
+                    time.sleep(0)  # the last SPIN_S before a relay edge: poll the clock
             now = self.clock.now_s
             left = max(0.0, self._estimates.get(trial.index, 0.0) - (now - self._began))
             stale = ({s: now - st.last_seen_s for s, st in self._acq.sensors.items()

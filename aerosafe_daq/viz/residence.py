@@ -76,7 +76,7 @@ def _markdown(result: pd.DataFrame, folder: Path, figures: list[Path]) -> Path:
              "| trial | " + " | ".join(label for _, label, _ in COLUMNS) + " | returned |",
              "|---" * (len(COLUMNS) + 2) + "|"]
     for r in room.itertuples():
-        cells = [_fmt(getattr(r, name), digits) for name, _, digits in COLUMNS]
+        cells = [fmt_number(getattr(r, name), digits) for name, _, digits in COLUMNS]
         lines.append(f"| {r.trial} | " + " | ".join(cells) +
                      f" | {'yes' if r.returned else 'no'} |")
     lines += ["", *[f"![trial figure]({p.name})" for p in figures]]
@@ -85,7 +85,8 @@ def _markdown(result: pd.DataFrame, folder: Path, figures: list[Path]) -> Path:
     return path
 
 
-def _fmt(value, digits: int) -> str:
+def fmt_number(value, digits: int) -> str:
+    """``value`` with ``digits`` decimals; ``-`` for a missing one (None, NaN)."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "-"
     return f"{value:.{digits}f}"

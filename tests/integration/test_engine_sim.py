@@ -60,6 +60,20 @@ def test_quickstart_runs_on_the_sim_into_a_session(tmp_path):
     assert np.isclose(pose["pose"]["orientation"]["z"], np.sin(np.pi / 4))  # yaw 90 deg: north
 
 
+def sim_devices(plan, **world_options):
+    """A simulated testbed for ``plan`` and every device of its profile, connected."""
+    from aerosafe_daq.devices.registry import DeviceContext, open_device, profile_roles
+    from aerosafe_daq.sim.world import World
+
+    world = World(plan.testbed, **world_options)
+    context = DeviceContext(clock=world.clock, world=world)
+    devices = {role: open_device(role, entry, context)
+               for role, entry in profile_roles(plan.profile, world.sensor_ids)}
+    for device in devices.values():
+        device.connect()
+    return world, devices
+
+
 class SensorThatDies:
     """A particle sensor that stops answering for good once the fog machine is on (a fake
     device wrapping the sim's)."""
@@ -83,18 +97,11 @@ class SensorThatDies:
 def test_a_sensor_dying_mid_cough_pauses_and_an_unattended_run_stops_with_relays_off(tmp_path):
     import pytest
 
-    from aerosafe_daq.devices.registry import DeviceContext, open_device, profile_roles
     from aerosafe_daq.orchestrator import Engine, EngineError
     from aerosafe_daq.recording import Recorder
-    from aerosafe_daq.sim.world import World
 
     plan = load_protocol(PROTOCOLS / "quickstart.yaml")
-    world = World(plan.testbed, resolution_m=0.2)
-    context = DeviceContext(clock=world.clock, world=world)
-    devices = {role: open_device(role, entry, context)
-               for role, entry in profile_roles(plan.profile, world.sensor_ids)}
-    for device in devices.values():
-        device.connect()
+    world, devices = sim_devices(plan, resolution_m=0.2)
     devices["sensors.pm-11"] = SensorThatDies(devices["sensors.pm-11"], world)
     with Recorder(tmp_path / "s", clock=world.clock) as recorder:
         engine = Engine(plan, devices, world.clock, recorder, world=world)
@@ -124,22 +131,15 @@ def test_the_grid_sweep_runs_every_planned_trial_with_its_conditions(tmp_path):
     twin on a coarse grid; every other part of each trial as planned."""
     from dataclasses import replace
 
-    from aerosafe_daq.devices.registry import DeviceContext, open_device, profile_roles
     from aerosafe_daq.orchestrator import Engine
     from aerosafe_daq.protocol.plan import SettleRule
     from aerosafe_daq.recording import Recorder
-    from aerosafe_daq.sim.world import World
 
     plan = load_protocol(PROTOCOLS / "grid-sweep.yaml")
     short = SettleRule(until="none")
     plan.steps = [replace(s, baseline_s=2.0, record_s=3.0, settle=short)
                   if hasattr(s, "cough_cell") else s for s in plan.steps]
-    world = World(plan.testbed, resolution_m=0.3, seed=plan.seed)
-    context = DeviceContext(clock=world.clock, world=world)
-    devices = {role: open_device(role, entry, context)
-               for role, entry in profile_roles(plan.profile, world.sensor_ids)}
-    for device in devices.values():
-        device.connect()
+    world, devices = sim_devices(plan, resolution_m=0.3, seed=plan.seed)
     with Recorder(tmp_path / "s", clock=world.clock) as recorder:
         outcomes = Engine(plan, devices, world.clock, recorder, world=world).run()
     assert [o.status for o in outcomes] == ["done"] * 396
@@ -160,19 +160,12 @@ def test_the_grid_sweep_runs_every_planned_trial_with_its_conditions(tmp_path):
 
 
 def test_resume_at_a_silent_sensor_goes_on_without_it_and_the_note_says_so_once(tmp_path):
-    from aerosafe_daq.devices.registry import DeviceContext, open_device, profile_roles
     from aerosafe_daq.orchestrator import Engine
     from aerosafe_daq.recording import Recorder
-    from aerosafe_daq.sim.world import World
 
     plan = load_protocol(PROTOCOLS / "quickstart.yaml")
     plan.steps = plan.steps[:1]
-    world = World(plan.testbed, resolution_m=0.2)
-    context = DeviceContext(clock=world.clock, world=world)
-    devices = {role: open_device(role, entry, context)
-               for role, entry in profile_roles(plan.profile, world.sensor_ids)}
-    for device in devices.values():
-        device.connect()
+    world, devices = sim_devices(plan, resolution_m=0.2)
     devices["sensors.pm-11"] = SensorThatDies(devices["sensors.pm-11"], world)
     asked = []
     with Recorder(tmp_path / "s", clock=world.clock) as recorder:
