@@ -139,6 +139,33 @@ def _block_metrics(t: np.ndarray, c: np.ndarray, params: ResidenceParams) -> dic
             "k_range": k_range}
 
 
+def time_to_baseline(t: np.ndarray, excess: np.ndarray, delta: np.ndarray | float,
+                     hold_s: float = ResidenceParams.hold_s) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's MRT of curves that are already an excess over their baseline.
+
+    ``t`` (n_samples,) from the release (only ``t >= 0`` is used), ``excess`` (n_curves,
+    n_samples), ``delta`` a threshold per curve or one for all. Returns ``(mrt_s, returned)``
+    with the definition of ``mrt_s`` in the module docstring (the first sample at or after the
+    peak from which the excess stays below ``delta`` for ``hold_s``); NaN and False where the
+    curve does not return within its record. For model predictions, which have no noise and no
+    pre-release window.
+    """
+    t, e = _check(t, excess)
+    j0 = int(np.searchsorted(t, 0.0, side="left"))
+    t, e = t[j0:], e[:, j0:]
+    m, n = e.shape
+    d = np.broadcast_to(np.asarray(delta, dtype=float), (m,))
+    if n == 0:
+        return np.full(m, np.nan), np.zeros(m, bool)
+    valid = np.isfinite(e)
+    has = valid.any(axis=1)
+    ip = np.where(valid, e, -np.inf).argmax(axis=1)
+    last_valid = n - 1 - valid[:, ::-1].argmax(axis=1)
+    mrt, returned = _time_to_baseline(t, e, ip, last_valid, d, hold_s)
+    returned &= has
+    return np.where(returned, mrt, np.nan), returned
+
+
 def rtd(t: np.ndarray, c: np.ndarray, baseline: np.ndarray | float
         ) -> tuple[np.ndarray, np.ndarray]:
     """Residence time distribution ``E(t)`` (1/s) and its cumulative ``F(t)`` of each curve.
