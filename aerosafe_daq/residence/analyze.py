@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from .metrics import KEYS, ResidenceError, ResidenceParams, residence_metrics
 
@@ -39,7 +41,7 @@ def analyze_pm(pm: pd.DataFrame, *, size: str = "pm2_5",
         return _empty(keys)
     value = pm[size].to_numpy(dtype=float)
     trial, trial_labels = _trial_codes(pm, keys)
-    sensor, sensor_labels = pd.factorize(pm["sensor"], sort=True)
+    sensor, sensor_labels = _codes(pm["sensor"])
     sensor_labels = np.asarray(sensor_labels, dtype=object)
     if ROOM in set(sensor_labels):
         raise ResidenceError(f'a sensor is named "{ROOM}", the name of the room mean; '
@@ -48,8 +50,10 @@ def analyze_pm(pm: pd.DataFrame, *, size: str = "pm2_5",
     n_trials, n_sensors = len(trial_labels), len(sensor_labels)
     curves = n_sensors + 1  # the sensors, then the room mean
 
-    extremes = pd.Series(tick).groupby(trial).agg(["min", "max"])  # every code has rows
-    lo, hi = extremes["min"].to_numpy(), extremes["max"].to_numpy()
+    lo = np.full(n_trials, np.iinfo(np.int64).max)  # every code has rows
+    hi = np.full(n_trials, np.iinfo(np.int64).min)
+    np.minimum.at(lo, trial, tick)
+    np.maximum.at(hi, trial, tick)
 
     # trials in passes of similar start, each pass on its own grid
     order = np.lexsort((hi, lo))
@@ -65,14 +69,8 @@ def analyze_pm(pm: pd.DataFrame, *, size: str = "pm2_5",
         bases.append(bases[-1] + members.size * curves * widths[-1])
     starts_a, widths_a, bases_a = np.array(starts), np.array(widths), np.array(bases[:-1])
 
-    p = pass_of[trial]
-    pos = bases_a[p] + (slot[trial] * curves + sensor) * widths_a[p] + (tick - starts_a[p])
-    ok = np.isfinite(value)
-    total = bases[-1]
-    sums = np.bincount(pos[ok], weights=value[ok], minlength=total)
-    counts = np.bincount(pos[ok], minlength=total)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        grid = np.where(counts > 0, sums / counts, np.nan)
+    pos = _positions(trial, sensor, tick, curves, pass_of, slot, starts_a, widths_a, bases_a)
+    grid = _scatter(pos, value, bases[-1])
     present = np.bincount(trial * n_sensors + sensor, minlength=n_trials * n_sensors) > 0
 
     parts = []
@@ -115,17 +113,92 @@ def _check(pm: pd.DataFrame, size: str) -> None:
 
 def _trial_codes(pm: pd.DataFrame, keys: list[str]) -> tuple[np.ndarray, pd.Index]:
     """A code per row for its trial (per session when there is one), and the trials in order."""
+    t_codes, t_labels = _codes(pm["trial"])
     if len(keys) == 1:
-        codes, labels = pd.factorize(pm["trial"], sort=True)
-        return codes, pd.Index(labels, name="trial")
-    s_codes, s_labels = pd.factorize(pm["session"], sort=True)
-    t_codes, t_labels = pd.factorize(pm["trial"], sort=True)
+        return t_codes, pd.Index(t_labels, name="trial")
+    s_codes, s_labels = _codes(pm["session"])
+    if len(s_labels) == 1:  # one session: the trial codes are the codes
+        return t_codes, pd.MultiIndex.from_arrays(
+            [np.repeat(np.asarray(s_labels), len(t_labels)), np.asarray(t_labels)], names=keys)
     codes, combined = pd.factorize(s_codes.astype(np.int64) * len(t_labels) + t_codes,
                                    sort=True)
     labels = pd.MultiIndex.from_arrays([np.asarray(s_labels).take(combined // len(t_labels)),
                                         np.asarray(t_labels).take(combined % len(t_labels))],
                                        names=keys)
     return codes, labels
+
+
+def _codes(column: pd.Series) -> tuple[np.ndarray, np.ndarray]:
+    """``pd.factorize(column, sort=True)``, without hashing where the column allows: a
+    categorical has its codes, a small range of integers is its own code, and Arrow strings
+    are dictionary-encoded by Arrow."""
+    if isinstance(column.dtype, pd.CategoricalDtype):
+        codes = column.cat.codes.to_numpy()
+        used = np.bincount(codes[codes >= 0], minlength=len(column.cat.categories)) > 0
+        categories = np.asarray(column.cat.categories, dtype=object)
+        order = np.argsort(categories, kind="stable")
+        order = order[used[order]]
+        remap = np.full(len(categories), -1, np.int64)
+        remap[order] = np.arange(order.size)
+        if not (codes >= 0).all():
+            return pd.factorize(column, sort=True)
+        return remap[codes], categories[order]
+    values = column.to_numpy() if column.dtype.kind in "iu" else None
+    if values is not None and values.size:
+        low, high = int(values.min()), int(values.max())
+        if high - low <= 4 * values.size + 1024:  # a bincount over the range is cheap
+            present = np.bincount(values - low, minlength=high - low + 1) > 0
+            remap = np.cumsum(present) - 1
+            return remap[values - low], np.flatnonzero(present) + low
+    if hasattr(column.array, "__arrow_array__") and column.dtype.kind in "OUT":
+        encoded = pc.dictionary_encode(pa.chunked_array(pa.array(column.array))).combine_chunks()
+        if encoded.null_count == 0:
+            labels = np.asarray(encoded.dictionary.to_pylist(), dtype=object)
+            order = np.argsort(labels, kind="stable")
+            remap = np.empty(order.size, np.int64)
+            remap[order] = np.arange(order.size)
+            return remap[encoded.indices.to_numpy(zero_copy_only=False)], labels[order]
+    return pd.factorize(column, sort=True)
+
+
+def _positions(trial, sensor, tick, curves, pass_of, slot, starts, widths, bases) -> np.ndarray:
+    """Each row's index in the stacked grids: pass base + (slot, curve, time) in the pass."""
+    p = pass_of[trial]
+    pos = slot[trial]
+    pos *= curves
+    pos += sensor
+    pos *= widths[p]
+    pos += tick
+    pos -= starts[p]
+    pos += bases[p]
+    return pos
+
+
+def _scatter(pos: np.ndarray, value: np.ndarray, total: int) -> np.ndarray:
+    """The grid of values at ``pos`` (NaN where none); two samples in one cell are averaged.
+
+    Most tables have one sample per sensor and grid time: then it is one assignment. That is
+    checked by the positions rising (a table sorted by trial, sensor and time), or else by
+    writing each row's number and reading it back (a repeated cell keeps only its last).
+    """
+    ok = np.isfinite(value)
+    if not ok.all():
+        pos, value = pos[ok], value[ok]
+    if pos.size < 2 or (np.diff(pos) > 0).all():
+        unique = True  # a table sorted by trial, sensor and time: one cheap pass says so
+    else:
+        owner = np.empty(total, np.int64)
+        rows = np.arange(pos.size)
+        owner[pos] = rows
+        unique = bool((owner[pos] == rows).all())
+    if unique:  # no cell written twice
+        grid = np.full(total, np.nan)
+        grid[pos] = value
+        return grid
+    sums = np.bincount(pos, weights=value, minlength=total)
+    counts = np.bincount(pos, minlength=total)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(counts > 0, sums / counts, np.nan)
 
 
 def _room_mean(sensors: np.ndarray) -> np.ndarray:

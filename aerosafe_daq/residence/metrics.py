@@ -113,26 +113,36 @@ def _block_metrics(t: np.ndarray, c: np.ndarray, params: ResidenceParams) -> dic
                 "mrt_s": nan, "t_mean_s": nan, "tau_s": nan, "decay_per_h": nan,
                 "returned": np.zeros(m, bool), "fit_points": np.zeros(m, np.int64),
                 "delta": delta, "k_range": np.full(m, "none")}
-    valid = np.isfinite(ca)
-    complete = valid.all(axis=1)
-    has = complete if complete.all() else complete | valid.any(axis=1)
-    ip = (ca if complete.all() else np.where(valid, ca, -np.inf)).argmax(axis=1)
+    complete = np.isfinite(ca.sum(axis=1))  # one read-only pass; most rows have no gap
+    if complete.all():
+        has, ip = complete, ca.argmax(axis=1)
+        last_valid = np.full(m, n - 1)
+    else:
+        ip, has, last_valid = ca.argmax(axis=1), complete.copy(), np.full(m, n - 1)
+        gappy = np.flatnonzero(~complete)  # only these rows pay for the NaN handling
+        valid = np.isfinite(ca[gappy])
+        has[gappy] = valid.any(axis=1)
+        ip[gappy] = np.where(valid, ca[gappy], -np.inf).argmax(axis=1)
+        last_valid[gappy] = n - 1 - valid[:, ::-1].argmax(axis=1)
     peak = np.where(has, ca[np.arange(m), ip], np.nan)
     t_peak = np.where(has, ta[ip], np.nan)
-    last_valid = np.where(complete, n - 1, n - 1 - valid[:, ::-1].argmax(axis=1))
 
-    e = ca - baseline[:, None]
-    mrt, returned = _time_to_baseline(ta, e, ip, last_valid, delta, params.hold_s)
+    # the excess c - baseline is never formed whole: compare c with baseline + delta, and
+    # integrate max(c, baseline), taking the baseline's own area off
+    mrt, returned = _time_to_baseline(ta, ca, ip, last_valid, baseline + delta, params.hold_s,
+                                      gap_free=bool(complete.all()))
     returned &= has & np.isfinite(baseline)
 
-    positive = np.maximum(e, 0.0)  # NaN stays NaN
-    area, moment = _integrals(ta, positive, complete)
+    area, moment = _integrals(ta, np.maximum(ca, baseline[:, None]), complete)  # NaN stays NaN
+    w = _trapezoid_weights(ta)
+    area -= baseline * w.sum()
+    moment -= baseline * (w @ ta)
     peak_excess = peak - baseline
     with np.errstate(invalid="ignore", divide="ignore"):
         t_mean = np.where(area > 0, moment / area, np.nan)
         tau = np.where((area > 0) & (peak_excess > 0), area / peak_excess, np.nan)
 
-    k, points, k_range = _decay(ta, ca, e, ip, baseline, peak_excess, delta, params)
+    k, points, k_range = _decay(ta, ca, ip, baseline, peak_excess, delta, params)
     return {"baseline": baseline, "noise": noise, "peak": peak, "t_peak_s": t_peak,
             "mrt_s": np.where(returned, mrt, np.nan), "t_mean_s": t_mean, "tau_s": tau,
             "decay_per_h": k, "returned": returned, "fit_points": points, "delta": delta,
@@ -161,7 +171,8 @@ def time_to_baseline(t: np.ndarray, excess: np.ndarray, delta: np.ndarray | floa
     has = valid.any(axis=1)
     ip = np.where(valid, e, -np.inf).argmax(axis=1)
     last_valid = n - 1 - valid[:, ::-1].argmax(axis=1)
-    mrt, returned = _time_to_baseline(t, e, ip, last_valid, d, hold_s)
+    mrt, returned = _time_to_baseline(t, e, ip, last_valid, d, hold_s,
+                                      gap_free=bool(valid.all()))
     returned &= has
     return np.where(returned, mrt, np.nan), returned
 
@@ -228,14 +239,15 @@ def _baseline(window: np.ndarray, hampel_k: float) -> tuple[np.ndarray, np.ndarr
     return baseline, noise
 
 
-def _time_to_baseline(t, e, ip, last_valid, delta, hold_s) -> tuple[np.ndarray, np.ndarray]:
+def _time_to_baseline(t, level, ip, last_valid, threshold, hold_s, *, gap_free=False
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Time of the first valid sample after the peak from which every valid sample for
-    ``hold_s`` is below delta, the curve's record reaching that far; NaN where none."""
-    n = e.shape[1]
+    ``hold_s`` is below ``threshold`` (per row), the curve's record reaching that far; NaN
+    where none. ``gap_free``: no row has a missing sample."""
+    n = level.shape[1]
     with np.errstate(invalid="ignore"):
-        below = e < delta[:, None]  # NaN compares False both ways: neither below nor a break
-        breaks = ~below if (last_valid == n - 1).all() and np.isfinite(e).all() \
-            else e >= delta[:, None]
+        below = level < threshold[:, None]  # NaN compares False both ways: neither below nor
+        breaks = ~below if gap_free else level >= threshold[:, None]  # a break
     idx = np.arange(n)
     end = np.searchsorted(t, t + hold_s - 1e-9, side="left")  # first sample a hold later
     starts = int(np.searchsorted(end, n))  # samples whose hold ends inside the record
@@ -294,10 +306,10 @@ def _integrals(t: np.ndarray, f: np.ndarray, complete: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:
     """Trapezoid integrals over ``t`` of each row of ``f`` and of ``t * f``, across gaps."""
     w = _trapezoid_weights(t)
+    both = np.stack([w, w * t], axis=1)  # one pass over f for both integrals
+    first, second = (f @ both).T.copy()  # a row with a gap comes out NaN: done again below
     if complete.all():
-        return f @ w, f @ (w * t)
-    full = np.where(complete[:, None], f, 0.0)
-    first, second = full @ w, full @ (w * t)
+        return first, second
     gappy = ~complete
     sub = f[gappy]
     valid = np.isfinite(sub)
@@ -323,51 +335,72 @@ def _cumulative_integral(t: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 def _fit_window(level, ip, lower, upper) -> tuple[np.ndarray, int, int]:
     """Samples from the peak ``ip`` up to the first valid one below ``lower`` that lie in
-    ``[lower, upper]`` (both per row), as a mask over the columns ``a:b`` that can hold any."""
+    ``[lower, upper]`` (both per row), as a mask over the columns ``a:b`` that can hold any.
+
+    Before that first low sample every valid sample is at or above ``lower`` already, so the
+    mask is the stretch ``ip <= j < stop`` where ``level <= upper`` (NaN compares False).
+    """
     n = level.shape[1]
     a = int(ip.min())
-    idx = np.arange(a, n)
-    after = idx[None, :] >= ip[:, None]
+    after = np.arange(a, n)[None, :] >= ip[:, None]
     with np.errstate(invalid="ignore"):
-        low = level[:, a:] < lower[:, None]
+        low = level[:, a:] < _bound(lower)
         low &= after
-        stop = np.where(low.any(axis=1), low.argmax(axis=1) + a, n)
+        found = low.any(axis=1)
+        stop = np.where(found, low.argmax(axis=1) + a, n)
         b = int(stop.max())
-        window = level[:, a:b]
-        inside = window >= lower[:, None]
-        inside &= window <= upper[:, None]
+        inside = level[:, a:b] <= _bound(upper)
     inside &= after[:, :b - a]
-    inside &= idx[None, :b - a] < stop[:, None]
+    if found.any():
+        inside &= np.arange(a, b)[None, :] < stop[:, None]
     return inside, a, b
 
 
-def _log_slope(t, e, use) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares slope of ``ln e`` on ``t`` over the ``use`` samples of each row, and
-    how many there were."""
-    w = use.astype(float)
-    points = use.sum(axis=1)
-    tc = t - t.mean() if t.size else t  # centred for the sums' precision
+def _bound(per_row: np.ndarray) -> np.ndarray | float:
+    """A per-row bound to compare a matrix with: one number when every row has the same
+    (a scalar comparison is several times faster than a broadcast one)."""
+    first = per_row[0] if per_row.size else 0.0
+    return float(first) if (per_row == first).all() else per_row[:, None]
+
+
+def _log_slope(t, c, baseline, use) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares slope of ``ln(c - baseline)`` on ``t`` over the ``use`` samples of each
+    row, and how many there were. Only those samples are gathered (a fraction of the window),
+    so the logarithm and the sums run over them alone: rows in order, each row's samples one
+    run, summed by ``reduceat`` over the rows that have any."""
+    m, width = use.shape
+    points = np.count_nonzero(use, axis=1)
+    flat = np.flatnonzero(use)
+    if flat.size == 0:
+        return np.full(m, np.nan), points
+    rows = np.repeat(np.arange(m), points)
+    cols = flat - rows * width
+    window = np.ascontiguousarray(c)  # c is a column slice; its copy gathers by flat index
+    tc = t[cols] - (t.mean() if t.size else 0.0)  # centred for the sums' precision
     with np.errstate(invalid="ignore", divide="ignore"):
-        y = np.log(np.fmax(e, np.finfo(float).tiny))  # finite everywhere; w zeroes the unused
-        y *= w
-        st, stt, sy, sty = w @ tc, w @ (tc * tc), y.sum(axis=1), y @ tc
+        y = np.log(np.fmax(window.ravel()[flat] - baseline[rows], np.finfo(float).tiny))
+        some = points > 0
+        starts = (np.cumsum(points) - points)[some]  # strictly increasing: one run per row
+        st, stt, sy, sty = (np.zeros(m) for _ in range(4))
+        for total, values in ((st, tc), (stt, tc * tc), (sy, y), (sty, y * tc)):
+            total[some] = np.add.reduceat(values, starts)
         return (points * sty - st * sy) / (points * stt - st * st), points
 
 
-def _decay(t, c, e, ip, baseline, peak_excess, delta, params: ResidenceParams):
+def _decay(t, c, ip, baseline, peak_excess, delta, params: ResidenceParams):
     m = c.shape[0]
     # the reading in the sensor range and above the baseline (so the log is defined)
     lower = np.fmax(np.full(m, params.fit_lower), np.nextafter(baseline, np.inf))
     use, a, b = _fit_window(c, ip, lower, np.full(m, params.fit_upper))
-    slope, points = _log_slope(t[a:b], e[:, a:b], use)
+    slope, points = _log_slope(t[a:b], c[:, a:b], baseline, use)
     use_sensor = points >= MIN_FIT_POINTS
     if not use_sensor.all():
         rows = ~use_sensor
-        share = peak_excess[rows]
+        share, base = peak_excess[rows], baseline[rows]
         low = np.maximum(PEAK_RANGE_LOWER_DELTAS * delta[rows], PEAK_RANGE_LOWER_SHARE * share)
-        use, a, b = _fit_window(e[rows], ip[rows], np.maximum(low, np.finfo(float).tiny),
-                                PEAK_RANGE_UPPER * share)
-        slope[rows], points[rows] = _log_slope(t[a:b], e[rows, a:b], use)
+        use, a, b = _fit_window(c[rows], ip[rows], base + np.maximum(low, np.finfo(float).tiny),
+                                base + PEAK_RANGE_UPPER * share)
+        slope[rows], points[rows] = _log_slope(t[a:b], c[rows, a:b], base, use)
     ok = points >= MIN_FIT_POINTS
     k = np.where(ok, -slope * 3600.0, np.nan)
     k_range = np.where(use_sensor, "sensor", np.where(ok, "peak", "none"))

@@ -206,3 +206,27 @@ def test_analyze_pm_skips_trials_that_never_coughed_and_tolerates_missing_sample
 def test_analyze_pm_names_the_missing_size_column():
     with pytest.raises(ValueError, match="pm10"):
         analyze_pm(pm_frame(trials=1), size="pm10")
+
+
+def test_analyze_pm_averages_two_samples_of_one_sensor_in_one_second():
+    pm = pm_frame(trials=1, sensors=1)
+    doubled = pm.copy()
+    doubled["t"] += 0.1  # the same grid second
+    doubled["pm2_5"] += 2.0
+    one, two = analyze_pm(pm), analyze_pm(pd.concat([pm, doubled], ignore_index=True))
+    np.testing.assert_allclose(two["baseline"], one["baseline"] + 1.0, atol=0.05)
+    np.testing.assert_allclose(two["peak"], one["peak"] + 1.0, atol=0.5)
+
+
+def test_analyze_pm_is_the_same_whatever_the_column_types_and_row_order():
+    later = pm_frame(trials=3, seed=2).assign(session="a-lab", trial=lambda f: f.trial + 5)
+    pm = pd.concat([pm_frame(trials=2, seed=1).assign(session="b-lab"), later],
+                   ignore_index=True)
+    plain = analyze_pm(pm)
+    typed = pm.astype({"session": "category", "sensor": "category"})
+    typed["trial"] = typed["trial"].astype("int32")
+    shuffled = typed.sample(frac=1.0, random_state=0)
+    for other in (analyze_pm(typed), analyze_pm(shuffled)):
+        pd.testing.assert_frame_equal(other, plain, check_dtype=False, check_categorical=False)
+    assert plain[["session", "trial"]].drop_duplicates().values.tolist() == \
+        [["a-lab", 5], ["a-lab", 6], ["a-lab", 7], ["b-lab", 0], ["b-lab", 1]]
