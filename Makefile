@@ -3,6 +3,8 @@
 #   make bench   the performance scripts in benchmarks/ (JSON each)
 #   make test    set up .venv with the test tools and run the fast test suite (what CI runs)
 #   make test-all  also the slow end-to-end checks
+#   make corpus  regenerate the models' training corpus on the sim (corpus/, about 15 min on
+#                2 cores; skips sessions already complete) and its sample in datasets/sample/
 
 PYTHON ?= python3
 VENV   := .venv
@@ -11,7 +13,7 @@ PIP    := $(BIN)/python -m pip
 # torch, when an extra asks for it, is pinned to 2.13.0 in pyproject.toml: that pin takes the
 # CPU build; an open range would pull a CUDA build of several GB.
 
-.PHONY: demo test test-all lint bench clean
+.PHONY: demo test test-all lint bench clean corpus
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -44,6 +46,9 @@ lint: $(VENV)/.stamp-dev
 
 bench: $(VENV)/.stamp-dev
 	@for b in benchmarks/bench_*.py; do [ -e "$$b" ] || continue; $(BIN)/python $$b; done
+
+corpus: $(VENV)/.stamp-demo
+	$(BIN)/python analysis/make_corpus.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

@@ -34,7 +34,9 @@ TRIALS_TABLE = pa.schema([
     ("purifier_col", pa.int64()), ("purifier_fan", pa.int64()), ("purifier_policy", pa.bool_()),
     ("cough_count", pa.int64()), ("repeat", pa.int64()), ("status", pa.string()),
     ("start", _TS), ("cough_time", _TS), ("end", _TS), ("attempts", pa.int64()),
-    ("note", pa.string())])
+    ("note", pa.string()),
+    # Added after the first sessions were recorded: readers must accept it missing.
+    ("ac_location", pa.string())])
 SESSION_KEYS = ("schema_version", "session", "protocol", "protocol_hash", "testbed",
                 "device_profile", "sensors", "software", "host", "operator", "start", "end",
                 "seed", "order")
@@ -49,6 +51,7 @@ def _trial_conditions(trial: dict[str, Any]) -> dict[str, Any]:
             "cough_row": cell[0] if cell else None, "cough_col": cell[1] if cell else None,
             "orientation": trial.get("orientation"), "ac_power": ac.get("power"),
             "ac_fan": ac.get("fan") if ac.get("power") else None,
+            "ac_location": ac.get("location"),  # where the unit is, on or off
             "purifier_row": pcell[0] if on and pcell else None,
             "purifier_col": pcell[1] if on and pcell else None,
             "purifier_fan": purifier.get("fan") if on else None,

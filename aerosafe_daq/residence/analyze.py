@@ -40,6 +40,11 @@ def analyze_pm(pm: pd.DataFrame, *, size: str = "pm2_5",
     if t.size == 0:
         return _empty(keys)
     value = pm[size].to_numpy(dtype=float)
+    if not np.isfinite(value).any():
+        have = [c for c in pm.columns if c.startswith(("pm", "nc"))
+                and pm[c].notna().any()]
+        raise ResidenceError(f"the pm column {size!r} holds no values; these do: "
+                             f"{', '.join(have) or '(none)'}")
     trial, trial_labels = _trial_codes(pm, keys)
     sensor, sensor_labels = _codes(pm["sensor"])
     sensor_labels = np.asarray(sensor_labels, dtype=object)

@@ -230,3 +230,9 @@ def test_analyze_pm_is_the_same_whatever_the_column_types_and_row_order():
         pd.testing.assert_frame_equal(other, plain, check_dtype=False, check_categorical=False)
     assert plain[["session", "trial"]].drop_duplicates().values.tolist() == \
         [["a-lab", 5], ["a-lab", 6], ["a-lab", 7], ["b-lab", 0], ["b-lab", 1]]
+
+
+def test_analyze_pm_says_when_the_size_column_holds_no_values():
+    pm = pm_frame(trials=1).assign(pm10=np.nan)
+    with pytest.raises(ValueError, match="'pm10' holds no values; these do: pm1_0, pm2_5"):
+        analyze_pm(pm, size="pm10")
