@@ -1,0 +1,444 @@
+"""The neural concentration models: an LSTM baseline and the compartment hybrids, in plain PyTorch.
+
+All predict the normalized excess of every cell, ``(N, C, T)``, on the time base ``t_s``:
+
+- ``lstm``: an LSTM over the per-step condition vector of :func:`data.global_features`
+  ``(N, T, Fg)``, a linear head to the C cells.
+- ``comp-lstm``: the same, with the compartment model's output of the C cells at that step
+  appended to each step's vector.
+- ``comp-gc-lstm``: a graph-convolution LSTM over the grid's cells: each cell's input is
+  :func:`data.node_features` ``(N, T, C, Fn)`` and the compartment output in that cell; every
+  gate is ``sigma(X W + A_hat H U + b)`` with ``A_hat = D^-1/2 (A + I) D^-1/2`` of the
+  4-neighbour grid (:func:`normalized_adjacency`), so a cell's state mixes with its
+  neighbours' each step; a linear head per cell.
+- ``-res``: the network predicts the compartment model's error, ``y - compartment``, and the
+  output adds the compartment back (the paper's residual connection). Its head starts at zero,
+  so an untrained residual model is its compartment model.
+
+The hybrids take a fitted :class:`CompartmentModel` as ``compartment=`` (cross-validation shares
+one per fold) or fit their own on the training trials with the purifier off. Its output is
+converted to this model's normalization if the two differ. Saved models keep the compartment
+beside the weights (``compartment/``).
+
+Training minimizes the MSE over the valid (non-NaN) points with Adam, in mini-batches of
+trials; with ``maml=True`` it is first-order MAML with tasks by purifier row
+(:mod:`aerosafe_daq.models.maml`), and :meth:`NeuralEstimator.adapt` fine-tunes a copy on a few
+trials of a new setup. Runs are deterministic on CPU given ``seed`` (and ``threads``); the
+global torch RNG and thread count are restored afterwards.
+
+Torch is the ``[ml]`` extra: it is imported when a model is fitted or loaded, never when this
+module is.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any, ClassVar, Self
+
+import numpy as np
+import pandas as pd
+
+from .base import (
+    WEIGHTS_PT,
+    Estimator,
+    ModelError,
+    Progress,
+    load_model,
+    register,
+    save_model,
+)
+from .data import Trials, global_features, node_features
+from .maml import fine_tune, meta_train, tasks_by_purifier_row
+
+COMPARTMENT_DIR = "compartment"
+PREDICT_CHUNK = 256  # trials per forward pass at prediction
+# Small enough for CI and the unit tests; every model learns something in a second or two.
+TINY = {"hidden": 8, "epochs": 4, "batch_size": 16, "support": 4, "query": 4,
+        "adapt_steps": 2}
+
+
+def import_torch() -> Any:
+    """The torch module, or a :class:`ModelError` that says how to install it."""
+    try:
+        import torch
+    except ImportError as exc:
+        raise ModelError("the neural models need PyTorch, part of the ml extra: "
+                         "pip install 'aerosafe-daq[ml]'") from exc
+    return torch
+
+
+def normalized_adjacency(adjacency: np.ndarray) -> np.ndarray:
+    """``D^-1/2 (A + I) D^-1/2`` of a (C, C) 0/1 adjacency (Kipf and Welling's GCN)."""
+    a = np.asarray(adjacency, dtype=float) + np.eye(len(adjacency))
+    d = 1.0 / np.sqrt(a.sum(axis=1))
+    return d[:, None] * a * d[None, :]
+
+
+@functools.cache
+def _nets() -> Any:
+    """The torch modules, built on first use so that importing this module needs no torch."""
+    torch = import_torch()
+    nn = torch.nn
+
+    class SequenceNet(nn.Module):
+        """LSTM over (N, T, F) step vectors -> (N, C, T)."""
+
+        def __init__(self, n_inputs: int, n_cells: int, hidden: int, layers: int):
+            super().__init__()
+            self.lstm = nn.LSTM(n_inputs, hidden, num_layers=layers, batch_first=True)
+            self.head = nn.Linear(hidden, n_cells)
+
+        def forward(self, x):
+            h, _ = self.lstm(x)
+            return self.head(h).transpose(1, 2)
+
+    class GraphConvLSTM(nn.Module):
+        """LSTM cells on the grid's nodes, (N, T, C, F) -> (N, C, T): every gate is
+        ``sigma(X W + A_hat H U + b)``, so each step mixes the neighbours' hidden states.
+        Gates in the order input, forget, output (sigmoid), candidate (tanh)."""
+
+        def __init__(self, n_inputs: int, hidden: int, a_hat: np.ndarray):
+            super().__init__()
+            self.hidden = hidden
+            self.w = nn.Linear(n_inputs, 4 * hidden)  # X W + b, for all steps at once
+            self.u = nn.Linear(hidden, 4 * hidden, bias=False)
+            self.head = nn.Linear(hidden, 1)
+            self.register_buffer("a_hat", torch.as_tensor(a_hat, dtype=torch.float32))
+            with torch.no_grad():  # forget gate open at the start
+                self.w.bias[hidden:2 * hidden].fill_(1.0)
+
+        def forward(self, x):
+            n, _, cells, _ = x.shape
+            hid = self.hidden
+            h = x.new_zeros(n, cells, hid)
+            c = x.new_zeros(n, cells, hid)
+            out = []
+            # unbind, not xw[:, k]: the backward of T slices would write T full-size gradients
+            for xw in self.w(x).unbind(dim=1):
+                gates = xw + self.u(self.a_hat @ h)
+                i, f, o = torch.sigmoid(gates[..., :3 * hid]).chunk(3, dim=-1)
+                c = torch.addcmul(f * c, i, torch.tanh(gates[..., 3 * hid:]))
+                h = o * torch.tanh(c)
+                out.append(h)
+            return self.head(torch.stack(out, dim=2)).squeeze(-1)
+
+    for cls in (SequenceNet, GraphConvLSTM):  # importable as neural.<name>, so they pickle
+        cls.__module__, cls.__qualname__ = __name__, cls.__name__
+    return SimpleNamespace(SequenceNet=SequenceNet, GraphConvLSTM=GraphConvLSTM)
+
+
+def __getattr__(name: str) -> Any:
+    """``SequenceNet`` and ``GraphConvLSTM`` on first access (what unpickling a model asks)."""
+    if name in ("SequenceNet", "GraphConvLSTM"):
+        return getattr(_nets(), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+@contextmanager
+def _torch_run(torch: Any, seed: int | None, threads: int | None) -> Iterator[None]:
+    """Seeded torch RNG and thread count for one fit or prediction; both restored after."""
+    before = torch.get_num_threads()
+    with torch.random.fork_rng(devices=[]):
+        if seed is not None:
+            torch.manual_seed(seed)
+        if threads:
+            torch.set_num_threads(threads)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(before)
+
+
+def _masked_mse(torch: Any, pred, y, mask):
+    """MSE over the points where ``mask`` is set (``y`` is 0 elsewhere)."""
+    return ((pred - y) ** 2 * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+class NeuralEstimator(Estimator):
+    """Training, prediction, adaptation and saving shared by the neural models.
+
+    Hyper-parameters: ``hidden`` LSTM units (per cell in the graph net), ``layers`` (sequence
+    models), ``epochs``, ``lr`` and ``batch_size`` (trials) of Adam, ``weight_decay``, ``seed``,
+    ``threads`` (torch CPU threads, 1 by default: these small recurrent nets run fastest on one,
+    and several threads on a busy machine run them 10-100x slower; None keeps torch's setting),
+    ``clip`` (gradient norm); ``hidden``, ``epochs`` and ``batch_size`` left None take the
+    model's :attr:`defaults`. ``maml`` trains with FOMAML: ``inner_steps`` K and ``inner_lr``
+    alpha of the inner loop, ``meta_lr`` beta of the outer Adam, ``support`` and ``query``
+    trials per episode. :meth:`adapt` takes ``adapt_steps`` plain steps of size ``inner_lr``
+    (more than K: the adaptation keeps improving past the K it was meta-trained for).
+    alpha is 10x the usual 0.01 because the loss is small (normalized excess averages about
+    0.02); at 0.3 to 1.0 meta-training of the graph net diverged on the synthetic corpus
+    within 20 to 40 epochs. Inner steps are clipped to ``clip`` like the outer ones.
+    """
+
+    uses_compartment: ClassVar[bool] = False
+    residual: ClassVar[bool] = False
+    graph: ClassVar[bool] = False
+    # Defaults of the hyper-parameters given as None, per model (the graph net pays per step).
+    defaults: ClassVar[dict[str, Any]] = {"hidden": 32, "epochs": 40, "batch_size": 32}
+
+    def __init__(self, *, hidden: int | None = None, layers: int = 1, epochs: int | None = None,
+                 lr: float = 3e-3, batch_size: int | None = None, weight_decay: float = 0.0,
+                 seed: int = 0, threads: int | None = 1, clip: float = 1.0, maml: bool = False,
+                 inner_steps: int = 1, inner_lr: float = 0.1, meta_lr: float = 3e-3,
+                 support: int = 16, query: int = 16, adapt_steps: int = 10):
+        d = self.defaults
+        super().__init__(hidden=d["hidden"] if hidden is None else hidden, layers=layers,
+                         epochs=d["epochs"] if epochs is None else epochs, lr=lr,
+                         batch_size=d["batch_size"] if batch_size is None else batch_size,
+                         weight_decay=weight_decay, seed=seed, threads=threads, clip=clip,
+                         maml=maml, inner_steps=inner_steps, inner_lr=inner_lr,
+                         meta_lr=meta_lr, support=support, query=query,
+                         adapt_steps=adapt_steps)
+
+    # -- inputs ------------------------------------------------------------------------------
+
+    def _compartment_out(self, conditions: pd.DataFrame, t_s: np.ndarray) -> np.ndarray | None:
+        """The compartment model's (N, C, T) in this model's normalization, or None."""
+        if not self.uses_compartment:
+            return None
+        comp = self.compartment_
+        out = np.asarray(comp.simulate(conditions, t_s), dtype=float)
+        if comp.norm_ != self.norm_:
+            out = self.norm_.apply(comp.norm_.invert(out))
+        return out
+
+    def _inputs(self, conditions: pd.DataFrame,
+                t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Network input ((N, T, F) or (N, T, C, F) float32) and the residual base (N, C, T)."""
+        comp = self._compartment_out(conditions, t_s)
+        if self.graph:
+            x = node_features(conditions, self.grid_, t_s)
+            x = np.concatenate([x, comp.transpose(0, 2, 1)[..., None]], axis=-1)
+        else:
+            x = global_features(conditions, self.grid_, t_s)
+            if comp is not None:
+                x = np.concatenate([x, comp.transpose(0, 2, 1)], axis=-1)
+        base = comp if self.residual else None
+        return x.astype(np.float32), base
+
+    def _build_net(self, n_inputs: int) -> Any:
+        """A new network; a residual one starts as its compartment model (a zero head)."""
+        nets = _nets()
+        if self.graph:
+            a_hat = normalized_adjacency(self.grid_.adjacency())
+            net = nets.GraphConvLSTM(n_inputs, self.hidden, a_hat)
+        else:
+            net = nets.SequenceNet(n_inputs, self.grid_.n_cells, self.hidden, self.layers)
+        if self.residual:
+            import torch
+
+            with torch.no_grad():
+                net.head.weight.zero_()
+                net.head.bias.zero_()
+        return net
+
+    def _loss_fn(self, torch: Any, x: np.ndarray, base: np.ndarray | None,
+                 y: np.ndarray) -> Callable:
+        """``loss(params, index)``: masked MSE of the net (with ``params`` if given) on trials
+        ``index``."""
+        xt = torch.as_tensor(x)
+        mask = torch.as_tensor(np.isfinite(y), dtype=torch.float32)
+        yt = torch.as_tensor(np.nan_to_num(y, nan=0.0), dtype=torch.float32)
+        bt = None if base is None else torch.as_tensor(base, dtype=torch.float32)
+        net = self.net_
+
+        def loss(params: dict | None, index: np.ndarray):
+            idx = torch.as_tensor(index, dtype=torch.long)
+            if params is None:
+                pred = net(xt[idx])
+            else:
+                pred = torch.func.functional_call(net, params, (xt[idx],))
+            if bt is not None:
+                pred = pred + bt[idx]
+            return _masked_mse(torch, pred, yt[idx], mask[idx])
+
+        return loss
+
+    # -- the estimator contract --------------------------------------------------------------
+
+    def fit(self, trials: Trials, *, progress: Progress | None = None) -> Self:
+        """Learn the weights (and, for a hybrid without ``compartment=``, its compartment)."""
+        torch = import_torch()
+        self._remember(trials)
+        if self.uses_compartment:
+            self.compartment_ = self._fitted_compartment(trials)
+        x, base = self._inputs(trials.conditions, self.t_s_)
+        with _torch_run(torch, self.seed, self.threads):
+            self.net_ = self._build_net(x.shape[-1])
+            loss = self._loss_fn(torch, x, base, trials.y)
+            if self.maml:
+                self.loss_history_ = meta_train(
+                    self.net_, loss, tasks_by_purifier_row(trials.conditions),
+                    epochs=self.epochs, inner_steps=self.inner_steps, inner_lr=self.inner_lr,
+                    meta_lr=self.meta_lr, support=self.support, query=self.query,
+                    seed=self.seed, clip=self.clip, progress=progress)
+            else:
+                self.loss_history_ = self._train(torch, loss, len(trials), progress)
+        self.net_.eval()
+        return self
+
+    def _train(self, torch: Any, loss: Callable, n_trials: int,
+               progress: Progress | None) -> list[float]:
+        """Plain mini-batch Adam; the mean batch loss of each epoch."""
+        optimizer = torch.optim.Adam(self.net_.parameters(), lr=self.lr,
+                                     weight_decay=self.weight_decay)
+        rng = np.random.default_rng(self.seed)
+        history = []
+        for epoch in range(self.epochs):
+            order = rng.permutation(n_trials)
+            total = 0.0
+            for start in range(0, n_trials, self.batch_size):
+                index = order[start:start + self.batch_size]
+                value = loss(None, index)
+                optimizer.zero_grad()
+                value.backward()
+                if self.clip:
+                    torch.nn.utils.clip_grad_norm_(self.net_.parameters(), self.clip)
+                optimizer.step()
+                total += float(value.detach()) * len(index)
+            history.append(total / n_trials)
+            if progress is not None:
+                progress(epoch + 1, self.epochs,
+                         f"{self.name} epoch {epoch + 1}/{self.epochs}: loss {history[-1]:.4g}")
+        return history
+
+    def predict(self, conditions: pd.DataFrame, t_s: np.ndarray | None = None) -> np.ndarray:
+        """Normalized excess of every cell, (N, C, T), for the trials in ``conditions``."""
+        self._check_fitted()
+        torch = import_torch()
+        t_s = self.t_s_ if t_s is None else np.asarray(t_s, dtype=float)
+        x, base = self._inputs(conditions, t_s)
+        parts = []
+        with _torch_run(torch, None, self.threads), torch.no_grad():
+            for start in range(0, len(x), PREDICT_CHUNK):
+                parts.append(self.net_(torch.as_tensor(x[start:start + PREDICT_CHUNK])))
+        out = (torch.cat(parts).double().numpy() if parts
+               else np.zeros((0, self.grid_.n_cells, len(t_s))))
+        return out if base is None else out + base
+
+    def adapt(self, trials: Trials, *, steps: int | None = None) -> Self:
+        """A copy fine-tuned on ``trials`` (the k shots of a new setup): ``steps`` (default
+        ``adapt_steps``) plain gradient steps of size ``inner_lr`` on all of them at once; the
+        compartment model is kept as it is. Zero-shot is the model without this."""
+        self._check_fitted()
+        torch = import_torch()
+        self.grid_.check_matches(trials.grid, what="adaptation data")
+        if len(trials) == 0:
+            raise ModelError("adapt needs at least one trial (the shots); got none")
+        adapted = copy.deepcopy(self)
+        x, base = adapted._inputs(trials.conditions, np.asarray(trials.t_s, dtype=float))
+        y = trials.y
+        if trials.norm != self.norm_:  # the shots were loaded with their own normalization
+            y = self.norm_.apply(trials.norm.invert(y))
+        with _torch_run(torch, self.seed, self.threads):
+            adapted.net_.train()
+            loss = adapted._loss_fn(torch, x, base, y)
+            fine_tune(adapted.net_, loss, np.arange(len(trials)),
+                      steps=self.adapt_steps if steps is None else steps, lr=self.inner_lr,
+                      clip=self.clip)
+            adapted.net_.eval()
+        return adapted
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "net_"):
+            raise ModelError(f"model {self.name!r} is not fitted: call fit(trials) first")
+
+    # -- saving ------------------------------------------------------------------------------
+
+    def _state(self) -> dict[str, Any]:
+        return {"net": self.net_.state_dict(), "n_inputs": self._n_inputs(),
+                "loss_history": np.asarray(self.loss_history_, dtype=float)}
+
+    def _save(self, run_dir: Path) -> None:
+        """weights.pt, weights.npz (sizes, loss history) and, for a hybrid, its compartment
+        model in ``compartment/``."""
+        super()._save(run_dir)
+        if self.uses_compartment:
+            save_model(self.compartment_, Path(run_dir) / COMPARTMENT_DIR)
+
+    def _load_state(self, run_dir: Path, state: dict[str, Any]) -> None:
+        if "net" not in state:
+            raise ModelError(f"{run_dir}: no {WEIGHTS_PT} with the network's weights")
+        if self.uses_compartment:
+            self.compartment_ = load_model(Path(run_dir) / COMPARTMENT_DIR, grid=self.grid_)
+        with _torch_run(import_torch(), self.seed, self.threads):
+            self.net_ = self._build_net(int(state["n_inputs"]))
+        self.net_.load_state_dict(state["net"])
+        self.net_.eval()
+        self.loss_history_ = [float(v) for v in state.get("loss_history", [])]
+
+    def _n_inputs(self) -> int:
+        return self.net_.w.in_features if self.graph else self.net_.lstm.input_size
+
+
+class _Hybrid(NeuralEstimator):
+    """A neural model fed (and, if residual, corrected towards) the compartment model.
+
+    ``compartment``: a fitted :class:`CompartmentModel` to use as it is; None fits one on the
+    training trials with the purifier off.
+    """
+
+    uses_compartment = True
+
+    def __init__(self, *, compartment: Any = None, **hyper: Any):
+        super().__init__(**hyper)
+        self.compartment = compartment  # not a saved parameter: saved as compartment/
+
+    def _fitted_compartment(self, trials: Trials) -> Any:
+        if self.compartment is not None:
+            if not hasattr(self.compartment, "grid_"):
+                raise ModelError(f"{self.name}: the compartment= model is not fitted")
+            self.compartment.grid_.check_matches(trials.grid, what="training data")
+            return self.compartment
+        from .compartment import CompartmentModel
+
+        off = np.flatnonzero(trials.conditions["purifier_fan"].to_numpy(dtype=int) == 0)
+        if len(off) == 0:
+            raise ModelError(f"{self.name} fits its compartment model on trials with the "
+                             "purifier off and the training data has none; pass compartment=")
+        return CompartmentModel().fit(trials.subset(off))
+
+
+@register
+class LSTMModel(NeuralEstimator):
+    """The LSTM baseline: conditions and time encoding only, no physics."""
+
+    name = "lstm"
+
+
+@register
+class CompLSTM(_Hybrid):
+    """Comp-LSTM: an LSTM over the conditions and the compartment output of all cells."""
+
+    name = "comp-lstm"
+
+
+@register
+class CompLSTMRes(CompLSTM):
+    """Comp-LSTM-Res: the LSTM predicts the compartment model's error."""
+
+    name = "comp-lstm-res"
+    residual = True
+
+
+@register
+class CompGCLSTM(_Hybrid):
+    """Comp-GC-LSTM: a graph-convolution LSTM over the cells, fed the compartment output."""
+
+    name = "comp-gc-lstm"
+    graph = True
+    defaults = {"hidden": 16, "epochs": 20, "batch_size": 32}
+
+
+@register
+class CompGCLSTMRes(CompGCLSTM):
+    """Comp-GC-LSTM-Res: the GC-LSTM predicts the compartment model's error."""
+
+    name = "comp-gc-lstm-res"
+    residual = True
