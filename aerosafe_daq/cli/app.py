@@ -7,6 +7,7 @@ import typer
 from .. import __version__
 from . import agent as agent_commands
 from . import devices as devices_commands
+from . import models as models_commands
 from . import plan as plan_commands
 from . import residence as residence_commands
 from . import run as run_commands
@@ -45,6 +46,7 @@ devices_commands.register(app)
 agent_commands.register(app)
 session_commands.register(app)
 residence_commands.register(app)
+models_commands.register(app)
 
 
 def main() -> None:
