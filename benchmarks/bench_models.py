@@ -29,6 +29,12 @@ sys.path.insert(0, str(ROOT))
 TARGET_S = 20 * 60.0
 
 
+def _shown(path) -> str:
+    """A data path as the results show it: relative to the repository when inside it."""
+    path = Path(path).resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, nargs="+", default=[ROOT / "corpus"])
@@ -66,7 +72,7 @@ def main() -> None:
         "benchmark": "bench_models", "package_version": __version__,
         "python": platform.python_version(), "torch": torch.__version__,
         "machine": platform.machine(), "cpu_count": os.cpu_count(), "threads": args.threads,
-        "data": [str(p) for p in args.data], "n_trials": len(trials),
+        "data": [_shown(p) for p in args.data], "n_trials": len(trials),
         "sessions": sorted(set(trials.conditions["session"])), "folds": args.folds,
         "config": args.config, "seed": args.seed,
         "load_s": round(load_s, 1), "evaluate_s": round(evaluate_s, 1),

@@ -29,7 +29,8 @@ With the rate matrix ``A`` of a condition (AC state and location, purifier cell 
 are the mean of ``C`` over each sample's bin ``[t - step/2, t + step/2)`` (how
 :func:`~aerosafe_daq.models.data.load_trials` averages the 1 Hz data), also in closed form.
 The rates are fitted by :func:`scipy.optimize.differential_evolution` (seeded, vectorized
-over the population) on purifier-off trials, minimizing the MSE on normalized excess; rates are
+over the population) on purifier-off trials, minimizing the MSE of ``s asinh(y / s)`` of the
+normalized excess (``tail_scale`` ``s``; the plain MSE with ``tail_scale=None``); rates are
 searched in log10.
 """
 
@@ -395,10 +396,11 @@ class CompartmentModel(Estimator):
     population per parameter), ``tol`` (DE relative tolerance), ``polish`` (an L-BFGS-B step at
     the end), ``bin_average`` (predict bin means like the data, else point values),
     ``purifier_off_only`` (fit only on trials with the purifier off, as the paper does),
-    ``tail_scale`` (``None``: the objective is the MSE of the normalized excess ``y``; a scale
-    ``s``: the MSE of ``s asinh(y / s)``, linear below ``s`` and logarithmic above, so the
-    decay tails that set the MRT weigh as much as the peaks; ``s`` about the trials' return
-    threshold, 3e-4, cut the held-out MRTE on the sim corpus from 66 s to 26 s at 1.5x the MSE).
+    ``tail_scale`` (a scale ``s``, 3e-4 by default: the objective is the MSE of
+    ``s asinh(y / s)``, linear below ``s`` and logarithmic above, so the decay tails that set
+    the MRT weigh as much as the peaks; ``s`` is about the trials' return threshold delta.
+    ``None``: the MSE of the normalized excess ``y`` itself. On the sim corpus' five folds the
+    tail-aware fit has a held-out MRTE of 26.6 s against 56.6 s, at about 1.6x the MSE).
 
     Learned: ``rates_`` (named rates, 1/s), ``x_`` (the search vector), ``layout_``, ``fit_``
     (final objective, evaluations, generations, trials used).
@@ -408,7 +410,7 @@ class CompartmentModel(Estimator):
 
     def __init__(self, *, seed: int = 0, maxiter: int = 150, popsize: int = 8,
                  tol: float = 1e-4, polish: bool = True, bin_average: bool = True,
-                 purifier_off_only: bool = True, tail_scale: float | None = None):
+                 purifier_off_only: bool = True, tail_scale: float | None = 3e-4):
         super().__init__(seed=seed, maxiter=maxiter, popsize=popsize, tol=tol, polish=polish,
                          bin_average=bin_average, purifier_off_only=purifier_off_only,
                          tail_scale=tail_scale)

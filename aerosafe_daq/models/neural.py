@@ -20,8 +20,18 @@ one per fold) or fit their own on the training trials with the purifier off. Its
 converted to this model's normalization if the two differ. Saved models keep the compartment
 beside the weights (``compartment/``).
 
-Training minimizes the MSE over the valid (non-NaN) points with Adam, in mini-batches of
-trials; with ``maml=True`` it is first-order MAML with tasks by purifier row
+Every net predicts the *tail-aware target* ``z = asinh(y / s)`` (``tail_scale`` ``s``, 3e-4 by
+default, about the trials' return threshold delta): linear below ``s``, logarithmic above, so
+the decay tails near delta, which set the MRT, weigh in the loss as much as the peaks (on the
+linear scale, normalized by the 99th-percentile peak, most points are about 1e-3 and an MSE
+ignores them). The output is ``s sinh(z)``; a residual model's ``z`` is ``asinh(comp / s)``
+plus the net's output, and the compartment output enters every hybrid as
+``asinh(comp / s) / 4`` (order one, like the other features). ``tail_scale=None`` trains on
+``y`` itself (in units of 0.01). Scores stay on linear normalized concentration
+(:mod:`~aerosafe_daq.models.metrics`).
+
+Training minimizes the MSE of ``z`` over the valid (non-NaN) points with Adam, in mini-batches
+of trials; with ``maml=True`` it is first-order MAML with tasks by purifier row
 (:mod:`aerosafe_daq.models.maml`), and :meth:`NeuralEstimator.adapt` fine-tunes a copy on a few
 trials of a new setup. Runs are deterministic on CPU given ``seed`` (and ``threads``); the
 global torch RNG and thread count are restored afterwards.
@@ -57,6 +67,10 @@ from .maml import fine_tune, meta_train, tasks_by_purifier_row
 
 COMPARTMENT_DIR = "compartment"
 PREDICT_CHUNK = 256  # trials per forward pass at prediction
+TARGET_VERSION = 2  # what the net's output means (2: z = asinh(y / tail_scale)); saved
+LINEAR_UNIT = 1e-2  # tail_scale None: the net's output is y / LINEAR_UNIT (order one)
+Z_MAX = 12.0  # |z| clip at prediction: sinh(12) 3e-4 is 50 times the 99th-percentile peak
+COMP_INPUT_SCALE = 4.0  # the compartment output enters the net as to_z(comp) / this
 # Small enough for CI and the unit tests; every model learns something in a second or two.
 TINY = {"hidden": 8, "epochs": 4, "batch_size": 16, "support": 4, "query": 4,
         "adapt_steps": 2}
@@ -159,6 +173,20 @@ def _masked_mse(torch: Any, pred, y, mask):
     return ((pred - y) ** 2 * mask).sum() / mask.sum().clamp(min=1.0)
 
 
+def to_z(y: np.ndarray, scale: float | None) -> np.ndarray:
+    """The training target of normalized excess ``y``: ``asinh(y / scale)`` (linear below
+    ``scale``, logarithmic above), or ``y / LINEAR_UNIT`` when ``scale`` is None."""
+    y = np.asarray(y, dtype=float)
+    return np.arcsinh(y / scale) if scale else y / LINEAR_UNIT
+
+
+def from_z(z: np.ndarray, scale: float | None) -> np.ndarray:
+    """Inverse of :func:`to_z`; with a ``scale``, ``z`` is clipped to :data:`Z_MAX` first (no
+    overflow of sinh)."""
+    z = np.asarray(z, dtype=float)
+    return scale * np.sinh(np.clip(z, -Z_MAX, Z_MAX)) if scale else z * LINEAR_UNIT
+
+
 class NeuralEstimator(Estimator):
     """Training, prediction, adaptation and saving shared by the neural models.
 
@@ -167,34 +195,39 @@ class NeuralEstimator(Estimator):
     ``threads`` (torch CPU threads, 1 by default: these small recurrent nets run fastest on one,
     and several threads on a busy machine run them 10-100x slower; None keeps torch's setting),
     ``clip`` (gradient norm); ``hidden``, ``epochs`` and ``batch_size`` left None take the
-    model's :attr:`defaults`. ``maml`` trains with FOMAML: ``inner_steps`` K and ``inner_lr``
+    model's :attr:`defaults` (``meta_lr`` too). ``tail_scale``: the target's scale (module
+    docstring). ``maml`` trains with FOMAML: ``inner_steps`` K and ``inner_lr``
     alpha of the inner loop, ``meta_lr`` beta of the outer Adam, ``support`` and ``query``
     trials per episode. :meth:`adapt` takes ``adapt_steps`` plain steps of size ``inner_lr``
     (more than K: the adaptation keeps improving past the K it was meta-trained for).
-    alpha is 10x the usual 0.01 because the loss is small (normalized excess averages about
-    0.02); at 0.3 to 1.0 meta-training of the graph net diverged on the synthetic corpus
-    within 20 to 40 epochs. Inner steps are clipped to ``clip`` like the outer ones.
+    The loss on ``z`` is of order 0.1 to 1, so alpha is the usual 0.01 (the earlier 0.1 was
+    tuned for the linear target, about 1e-4). Episodes of 8 + 8 trials give about six outer
+    steps per epoch on the corpus' folds (16 + 16 gave three, and the graph net barely moved in
+    20 epochs). Inner steps are clipped to ``clip`` like the outer ones.
     """
 
     uses_compartment: ClassVar[bool] = False
     residual: ClassVar[bool] = False
     graph: ClassVar[bool] = False
     # Defaults of the hyper-parameters given as None, per model (the graph net pays per step).
-    defaults: ClassVar[dict[str, Any]] = {"hidden": 32, "epochs": 40, "batch_size": 32}
+    defaults: ClassVar[dict[str, Any]] = {"hidden": 64, "epochs": 100, "batch_size": 32,
+                                          "meta_lr": 3e-3}
 
     def __init__(self, *, hidden: int | None = None, layers: int = 1, epochs: int | None = None,
                  lr: float = 3e-3, batch_size: int | None = None, weight_decay: float = 0.0,
                  seed: int = 0, threads: int | None = 1, clip: float = 1.0, maml: bool = False,
-                 inner_steps: int = 1, inner_lr: float = 0.1, meta_lr: float = 3e-3,
-                 support: int = 16, query: int = 16, adapt_steps: int = 10):
+                 inner_steps: int = 1, inner_lr: float = 0.01, meta_lr: float | None = None,
+                 support: int = 8, query: int = 8, adapt_steps: int = 10,
+                 tail_scale: float | None = 3e-4):
         d = self.defaults
         super().__init__(hidden=d["hidden"] if hidden is None else hidden, layers=layers,
                          epochs=d["epochs"] if epochs is None else epochs, lr=lr,
                          batch_size=d["batch_size"] if batch_size is None else batch_size,
                          weight_decay=weight_decay, seed=seed, threads=threads, clip=clip,
                          maml=maml, inner_steps=inner_steps, inner_lr=inner_lr,
-                         meta_lr=meta_lr, support=support, query=query,
-                         adapt_steps=adapt_steps)
+                         meta_lr=d["meta_lr"] if meta_lr is None else meta_lr,
+                         support=support, query=query,
+                         adapt_steps=adapt_steps, tail_scale=tail_scale)
 
     # -- inputs ------------------------------------------------------------------------------
 
@@ -210,16 +243,27 @@ class NeuralEstimator(Estimator):
 
     def _inputs(self, conditions: pd.DataFrame,
                 t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Network input ((N, T, F) or (N, T, C, F) float32) and the residual base (N, C, T)."""
+        """Network input ((N, T, F) or (N, T, C, F) float32) and the residual base (N, C, T),
+        both on the net's scale: the compartment output ``comp`` enters as
+        ``to_z(comp) / COMP_INPUT_SCALE`` (order one, like the other features; the raw
+        normalized excess, mostly about 1e-3, would be all but invisible to the net) and
+        the base of a residual model is ``to_z(comp)``."""
         comp = self._compartment_out(conditions, t_s)
+        zc = None
+        if comp is not None:
+            comp = np.nan_to_num(comp, nan=0.0, posinf=0.0, neginf=0.0)
+            zc = to_z(comp, self.tail_scale)
+            if self.tail_scale:
+                zc = np.clip(zc, -Z_MAX, Z_MAX)
         if self.graph:
             x = node_features(conditions, self.grid_, t_s)
-            x = np.concatenate([x, comp.transpose(0, 2, 1)[..., None]], axis=-1)
+            x = np.concatenate([x, zc.transpose(0, 2, 1)[..., None] / COMP_INPUT_SCALE],
+                               axis=-1)
         else:
             x = global_features(conditions, self.grid_, t_s)
-            if comp is not None:
-                x = np.concatenate([x, comp.transpose(0, 2, 1)], axis=-1)
-        base = comp if self.residual else None
+            if zc is not None:
+                x = np.concatenate([x, zc.transpose(0, 2, 1) / COMP_INPUT_SCALE], axis=-1)
+        base = zc if self.residual else None
         return x.astype(np.float32), base
 
     def _build_net(self, n_inputs: int) -> Any:
@@ -241,10 +285,12 @@ class NeuralEstimator(Estimator):
     def _loss_fn(self, torch: Any, x: np.ndarray, base: np.ndarray | None,
                  y: np.ndarray) -> Callable:
         """``loss(params, index)``: masked MSE of the net (with ``params`` if given) on trials
-        ``index``."""
+        ``index``, on the training target ``to_z(y)``."""
         xt = torch.as_tensor(x)
-        mask = torch.as_tensor(np.isfinite(y), dtype=torch.float32)
-        yt = torch.as_tensor(np.nan_to_num(y, nan=0.0), dtype=torch.float32)
+        ok = np.isfinite(y)
+        mask = torch.as_tensor(ok, dtype=torch.float32)
+        yt = torch.as_tensor(np.where(ok, to_z(np.where(ok, y, 0.0), self.tail_scale), 0.0),
+                             dtype=torch.float32)
         bt = None if base is None else torch.as_tensor(base, dtype=torch.float32)
         net = self.net_
 
@@ -318,9 +364,9 @@ class NeuralEstimator(Estimator):
         with _torch_run(torch, None, self.threads), torch.no_grad():
             for start in range(0, len(x), PREDICT_CHUNK):
                 parts.append(self.net_(torch.as_tensor(x[start:start + PREDICT_CHUNK])))
-        out = (torch.cat(parts).double().numpy() if parts
-               else np.zeros((0, self.grid_.n_cells, len(t_s))))
-        return out if base is None else out + base
+        z = (torch.cat(parts).double().numpy() if parts
+             else np.zeros((0, self.grid_.n_cells, len(t_s))))
+        return from_z(z if base is None else z + base, self.tail_scale)
 
     def adapt(self, trials: Trials, *, steps: int | None = None) -> Self:
         """A copy fine-tuned on ``trials`` (the k shots of a new setup): ``steps`` (default
@@ -353,6 +399,7 @@ class NeuralEstimator(Estimator):
 
     def _state(self) -> dict[str, Any]:
         return {"net": self.net_.state_dict(), "n_inputs": self._n_inputs(),
+                "target_version": TARGET_VERSION,
                 "loss_history": np.asarray(self.loss_history_, dtype=float)}
 
     def _save(self, run_dir: Path) -> None:
@@ -365,6 +412,9 @@ class NeuralEstimator(Estimator):
     def _load_state(self, run_dir: Path, state: dict[str, Any]) -> None:
         if "net" not in state:
             raise ModelError(f"{run_dir}: no {WEIGHTS_PT} with the network's weights")
+        if int(state.get("target_version", 1)) != TARGET_VERSION:
+            raise ModelError(f"{run_dir}: saved by an older version whose network predicts "
+                             "another target; train the model again")
         if self.uses_compartment:
             self.compartment_ = load_model(Path(run_dir) / COMPARTMENT_DIR, grid=self.grid_)
         with _torch_run(import_torch(), self.seed, self.threads):
@@ -433,7 +483,7 @@ class CompGCLSTM(_Hybrid):
 
     name = "comp-gc-lstm"
     graph = True
-    defaults = {"hidden": 16, "epochs": 20, "batch_size": 32}
+    defaults = {"hidden": 16, "epochs": 30, "batch_size": 32, "meta_lr": 1e-2}
 
 
 @register

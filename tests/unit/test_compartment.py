@@ -138,7 +138,8 @@ def test_fit_recovers_known_rates_from_noisy_synthetic_trials():
     truth = CompartmentModel.from_rates(GRID, RATES, t_s=T_S)
     frame = random_conditions(40)
     trials = synthetic(truth, frame, noise=0.002)
-    model = CompartmentModel(seed=1, maxiter=60, popsize=6).fit(trials)
+    # the linear MSE (tail_scale None), so that the fit's MSE can be held against the noise's
+    model = CompartmentModel(seed=1, maxiter=60, popsize=6, tail_scale=None).fit(trials)
     got = model.rates_
     for state in ("off", "low", "high"):
         assert got["exchange_per_s"][state] == pytest.approx(RATES["exchange_per_s"][state],

@@ -28,7 +28,7 @@ from aerosafe_daq.models import (  # noqa: E402
 )
 from aerosafe_daq.models.compartment import CompartmentModel  # noqa: E402
 from aerosafe_daq.models.maml import tasks_by_purifier_row  # noqa: E402
-from aerosafe_daq.models.neural import TINY, normalized_adjacency  # noqa: E402
+from aerosafe_daq.models.neural import TINY, from_z, normalized_adjacency, to_z  # noqa: E402
 
 NEURAL = ("lstm", "comp-lstm", "comp-lstm-res", "comp-gc-lstm", "comp-gc-lstm-res")
 GRID = GridSpec(testbed="chamber-3x3", rows=3, cols=3, volume_m3=21.6, cell_volume_m3=2.4,
@@ -42,6 +42,7 @@ RATES = {"exchange_per_s": {"off": 0.004, "low": 0.01, "high": 0.02},
          "source_mass": 2.0}
 T_S = np.arange(0.0, 401.0, 20.0)
 NORM = Normalization("pm2_5", 1000.0)
+TAIL = 0.02  # the training target's tail scale, about these trials' return threshold delta
 
 
 @pytest.fixture(autouse=True)
@@ -88,7 +89,7 @@ def wrong_compartment() -> CompartmentModel:
 
 def model(name: str, **hyper) -> object:
     extra = {} if name == "lstm" else {"compartment": wrong_compartment()}
-    return make(name, **{**TINY, **hyper}, **extra)
+    return make(name, **{**TINY, "tail_scale": TAIL, **hyper}, **extra)
 
 
 def mse(pred: np.ndarray, trials: Trials) -> float:
@@ -116,7 +117,8 @@ def test_a_tiny_lstm_learns_a_synthetic_task(train):
 
 def test_a_tiny_gc_lstm_beats_its_wrong_compartment_model(train):
     comp = wrong_compartment()
-    est = make("comp-gc-lstm-res", **{**TINY, "epochs": 30, "lr": 1e-2}, compartment=comp)
+    est = make("comp-gc-lstm-res", **{**TINY, "epochs": 30, "lr": 1e-2, "tail_scale": TAIL},
+               compartment=comp)
     est.fit(train)
     held = synthetic(12, seed=1)
     assert est.loss_history_[-1] < 0.6 * est.loss_history_[0]
@@ -191,6 +193,27 @@ def test_save_and_load_give_identical_predictions_and_keep_the_compartment(train
     np.testing.assert_array_equal(back.compartment_.x_, est.compartment_.x_)
 
 
+def test_a_model_saved_with_the_old_linear_target_is_refused(train, tmp_path):
+    est = model("lstm", epochs=1).fit(train)
+    save_model(est, tmp_path / "old")
+    path = tmp_path / "old" / "weights.npz"
+    arrays = dict(np.load(path))
+    del arrays["target_version"]
+    np.savez(path, **arrays)
+    with pytest.raises(ModelError, match="older version"):
+        load_model(tmp_path / "old")
+
+
+def test_the_tail_aware_target_round_trips_and_is_linear_near_zero():
+    y = np.array([-1e-3, 0.0, 1e-5, 3e-4, 0.01, 1.0])
+    np.testing.assert_allclose(from_z(to_z(y, 3e-4), 3e-4), y, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(from_z(to_z(y, None), None), y, rtol=1e-12)
+    assert to_z(np.array([1e-6]), 3e-4)[0] == pytest.approx(1e-6 / 3e-4, rel=1e-5)
+    assert np.isfinite(from_z(np.array([1e6]), 3e-4)).all()  # clipped, no overflow
+    assert make("lstm").get_params()["tail_scale"] == 3e-4
+    assert CompartmentModel().get_params()["tail_scale"] == 3e-4
+
+
 def test_a_fitted_model_pickles_for_worker_processes(train):
     est = model("comp-gc-lstm", epochs=1).fit(train)
     back = pickle.loads(pickle.dumps(est))
@@ -209,7 +232,7 @@ def test_fomaml_trains_and_its_adapted_model_beats_the_unadapted_one():
     train = synthetic(48, seed=2)
     shifted = synthetic(16, seed=3, scale=1.6)  # more aerosol per cough than in training
     shots, held = shifted.subset(np.arange(4)), shifted.subset(np.arange(4, 16))
-    # alpha 0.5, not the default 0.1: a tiny net meta-trained for 12 epochs, adapted 5 steps
+    # alpha 0.5, not the default 0.01: a tiny net meta-trained for 12 epochs, adapted 5 steps
     est = model("comp-lstm-res", maml=True, epochs=12, support=6, query=6, inner_lr=0.5)
     est.fit(train)
     assert len(est.loss_history_) == 12
