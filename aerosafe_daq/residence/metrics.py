@@ -251,10 +251,12 @@ def _time_to_baseline(t, level, ip, last_valid, threshold, hold_s, *, gap_free=F
     idx = np.arange(n)
     end = np.searchsorted(t, t + hold_s - 1e-9, side="left")  # first sample a hold later
     starts = int(np.searchsorted(end, n))  # samples whose hold ends inside the record
+    if starts == 0:  # the record is shorter than the hold: no curve can return in it
+        return np.full(level.shape[0], np.nan), np.zeros(level.shape[0], bool)
     end = end[:starts]
-    span = int(end[0]) if starts else 0
+    span = int(end[0])
     # held at j: no break from j to end[j] (j itself is below, so it is no break)
-    if starts and (end - idx[:starts] == span).all():  # evenly sampled
+    if (end - idx[:starts] == span).all():  # evenly sampled
         held = ~_window_any(breaks, span + 1)
     else:
         seen = np.cumsum(breaks, axis=1, dtype=np.int64)

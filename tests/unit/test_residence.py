@@ -236,3 +236,11 @@ def test_analyze_pm_says_when_the_size_column_holds_no_values():
     pm = pm_frame(trials=1).assign(pm10=np.nan)
     with pytest.raises(ValueError, match="'pm10' holds no values; these do: pm1_0, pm2_5"):
         analyze_pm(pm, size="pm10")
+
+
+def test_a_record_shorter_than_the_hold_has_figures_but_no_return():
+    t = np.arange(-60.0, 25.0)
+    c = decays(800, 60, curves=2, t=t)
+    out = residence_metrics(t, c)
+    assert not out["returned"].any() and np.isnan(out["mrt_s"]).all()
+    assert np.isfinite(out["peak"]).all() and np.isfinite(out["baseline"]).all()
