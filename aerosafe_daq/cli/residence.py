@@ -121,11 +121,26 @@ def report(
     out: Path | None = typer.Option(None, help="Folder for the figures and report.md "
                                     "(default: SESSION/report)."),
 ) -> None:
-    """A PNG per trial (curves, baseline band, MRT marker, room mean) and a Markdown table."""
+    """A PNG per trial (curves, baseline band, MRT marker, room mean) and a Markdown table;
+    for a session folder also an overview page (layout, every trial's curves, MRT maps)."""
     with reporting():
         from ..viz.residence import write_report
 
         log, result, _ = _analyze(source, size, None)
         folder = out or ((source if source.is_dir() else source.parent) / "report")
         written = write_report(log.pm, result, folder, size=size)
+        overview = _overview(source, log.pm, result, folder, size)
     print(f"wrote {len(written) - 1} figure(s) and {written[-1]}")
+    if overview:
+        print(f"wrote the session overview: {overview[-1]} (and {overview[-2].name})")
+
+
+def _overview(source: Path, pm, result, folder: Path, size: str) -> list[Path]:
+    """The session overview page, when ``source`` is a session folder."""
+    from ..recording import Session
+    from ..viz.overview import write_overview
+
+    if not (source.is_dir() and (source / "session.json").is_file()):
+        return []
+    session = Session(source)
+    return write_overview(session.meta, session.trials, pm, result, folder, size=size)

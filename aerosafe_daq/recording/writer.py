@@ -14,6 +14,9 @@ wall/monotonic anchor taken at start); ``publish_time`` is the source's own stam
 trial's rows to :class:`~.tables.SessionTables` and its audio file to
 :class:`~.audio.TrialAudio`. ``resume=True`` continues a session: its earlier recording is
 copied into the new ``recording.mcap`` first, so a session always has one.
+
+:meth:`Recorder.subscribe` hands every message to a callback as it is written (a live viewer),
+decoded as :meth:`Session.messages <.reader.Session.messages>` would return it.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +44,7 @@ from .export import (
     session_meta,
     write_json_atomic,
 )
+from .reader import Message
 from .salvage import Rows, messages_of, previous_recording
 from .schema import AUDIO_ENCODING, SCHEMAS, decode_audio, encode_audio, pose_message
 from .tables import SessionTables
@@ -117,6 +122,7 @@ class Recorder:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
+        self._subscribers: list[Callable[[Message], None]] = []
         if previous is not None:
             self._carry_over(previous)
         self._mcap.flush()
@@ -190,6 +196,12 @@ class Recorder:
         """Queue one pose of a rover."""
         host_ns = self.clock.monotonic_ns() if host_ns is None else host_ns
         return self._offer(("pose", agent, pose, host_ns))
+
+    def subscribe(self, callback: Callable[[Message], None]) -> None:
+        """Call ``callback(message)`` with each message once it is in the MCAP (not the ones a
+        resumed session carries over). It runs on the writer thread, so it must be quick; if it
+        raises, the error is counted (``stats``) and it is called no more."""
+        self._subscribers.append(callback)
 
     @property
     def dropped(self) -> int:
@@ -334,7 +346,7 @@ class Recorder:
             body = {**s.values(), "host_ns": int(s.host_ns), "status": int(s.status),
                     "trial": trial}
             log = self.epoch_ns(s.host_ns)
-            self._add("pm", f"/pm/{sensor}", log, device_ns or s.host_ns, _json(body))
+            self._add("pm", f"/pm/{sensor}", log, device_ns or s.host_ns, _json(body), body)
             if trial is not None:
                 self._pm_open.setdefault(trial, []).append(
                     (sensor, trial, log, tuple(float(body[k]) for k in PM_FIELDS)))
@@ -349,14 +361,16 @@ class Recorder:
                 self._audio.end_trial(trial)
         elif kind == "audio":
             _, mic, data, adc_ns, samplerate, trial = item
-            self._add("audio", f"/audio/{mic}", self.epoch_ns(adc_ns), adc_ns, data)
+            decoded = decode_audio(data) if trial is not None or self._subscribers else None
+            self._add("audio", f"/audio/{mic}", self.epoch_ns(adc_ns), adc_ns, data, decoded)
             if trial is not None:
-                self._audio.write(mic, trial, decode_audio(data)["frames"], samplerate)
+                self._audio.write(mic, trial, decoded["frames"], samplerate)
 
         elif kind == "pose":
             _, agent, p, host_ns = item
             log = self.epoch_ns(host_ns)
-            self._add("pose", f"/pose/{agent}", log, host_ns, _json(pose_message(p, log, host_ns)))
+            message = pose_message(p, log, host_ns)
+            self._add("pose", f"/pose/{agent}", log, host_ns, _json(message), message)
         elif kind == "export":
             snap = item[1]
             try:
@@ -372,7 +386,7 @@ class Recorder:
         body = {"source": source, "kind": kind, "value": value, "trial": trial,
                 "host_ns": int(host_ns)}
         log = self.epoch_ns(host_ns)
-        self._add("events", "/events", log, host_ns, _json(body))
+        self._add("events", "/events", log, host_ns, _json(body), body)
         self._event_rows.append((log, trial, source, kind, value))
 
     def _note_drops(self) -> None:
@@ -382,7 +396,8 @@ class Recorder:
             self._write_event("recorder", "dropped", {"count": delta, "total": total},
                               self._trial, self.clock.monotonic_ns())
 
-    def _add(self, schema: str, topic: str, log_ns: int, publish_ns: int, data: bytes) -> None:
+    def _add(self, schema: str, topic: str, log_ns: int, publish_ns: int, data: bytes,
+             decoded: Any = None) -> None:
         channel = self._channels.get(topic)
         if channel is None:
             channel = self._register(schema, topic)
@@ -391,6 +406,17 @@ class Recorder:
         self._mcap.add_message(channel, log_time=int(log_ns), publish_time=int(publish_ns),
                                sequence=seq, data=data)
         self.written += 1
+        if self._subscribers and decoded is not None:
+            self._notify(Message(topic, int(log_ns), int(publish_ns), seq, decoded))
+
+    def _notify(self, message: Message) -> None:
+        for callback in list(self._subscribers):
+            try:
+                callback(message)
+            except Exception as exc:  # a broken viewer must not cost the recording
+                self._subscribers.remove(callback)
+                self.errors += 1
+                self.last_error = f"subscriber {callback!r}: {type(exc).__name__}: {exc}"
 
     def _register(self, schema: str, topic: str) -> int:
         if schema not in self._schemas:
