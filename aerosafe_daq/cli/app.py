@@ -8,11 +8,13 @@ from .. import __version__
 from . import agent as agent_commands
 from . import devices as devices_commands
 from . import models as models_commands
+from . import placement as placement_commands
 from . import plan as plan_commands
 from . import residence as residence_commands
 from . import run as run_commands
 from . import session as session_commands
 from . import sim as sim_commands
+from . import view as view_commands
 from .common import state
 
 app = typer.Typer(
@@ -47,6 +49,8 @@ agent_commands.register(app)
 session_commands.register(app)
 residence_commands.register(app)
 models_commands.register(app)
+placement_commands.register(app)
+view_commands.register(app)
 
 
 def main() -> None:

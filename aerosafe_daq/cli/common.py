@@ -41,3 +41,29 @@ def print_error(exc: AerosafeError) -> None:
             print(problem, file=sys.stderr)
     else:
         print(f"error: {exc}", file=sys.stderr)
+
+
+def parse_cell(text: str, what: str) -> tuple[int, int]:
+    """``ROW,COL`` from the command line; ``what`` names the option in the error."""
+    try:
+        row, col = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ArgumentError(f"{what} {text!r}: write ROW,COL, e.g. 1,2") from None
+    return (row, col)
+
+
+def parse_cough(bed, cough_cell: str, orientation: str, layout: str) -> tuple[tuple[int, int], str]:
+    """The cough cell (one the cougher can stand on in ``layout``) and heading of the options
+    ``--layout``, ``--cough-cell`` and ``--orientation``, each error naming its option."""
+    from ..protocol.fields import read_orientation
+
+    if layout not in bed.layout_names:
+        raise ArgumentError(f"--layout {layout!r} is not one of {', '.join(bed.layout_names)}")
+    cell = parse_cell(cough_cell, "--cough-cell")
+    reason = bed.why_inaccessible(cell, layout)
+    if reason:
+        raise ArgumentError(f"--cough-cell: {reason}")
+    try:
+        return cell, read_orientation(orientation)
+    except ValueError as exc:
+        raise ArgumentError(f"--orientation: {exc}") from None

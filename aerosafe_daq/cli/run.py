@@ -2,7 +2,8 @@
 
 ``aerosafe run --resume SESSION`` carries on a session that crashed or was stopped, at the
 first trial its ledger does not show as done. Ctrl-C pauses and asks (resume, skip the trial,
-abort); SIGTERM ends the run with every relay off and the recording finished.
+abort); SIGTERM ends the run with every relay off and the recording finished. ``--view``
+streams the run to a Rerun viewer as it is recorded (and saves it as ``SESSION/live.rrd``).
 """
 
 from __future__ import annotations
@@ -44,16 +45,23 @@ def run(
                                        "first unfinished trial."),
     operator: str | None = typer.Option(None, help="Who runs the experiment, for session.json "
                                         "(default: the login name)."),
+    view: bool = typer.Option(False, "--view", help="Watch the run live in Rerun (needs the "
+                              "viz extra)."),
+    placement_model: Path | None = typer.Option(
+        None, "--placement-model", help="Run folder of the model Algorithm 1 uses in the "
+        "purifier: {cell: policy} trials (default: the built-in compartment model of "
+        "chamber-3x3)."),
 ) -> None:
     """Run every trial of a protocol on its devices and record the session."""
     with reporting():
         if clock not in CLOCKS:
             raise ArgumentError(f"--clock {clock!r}: use one of {', '.join(CLOCKS)}")
         if resume is not None:
-            if protocol is not None or out is not None or devices is not None:
+            if protocol is not None or out is not None or devices is not None \
+                    or placement_model is not None:
                 raise ArgumentError("--resume takes the session folder only: the protocol, "
                                     "devices and clock are the session's own")
-            code = _run(*_resumed(resume), resume=True)
+            code = _run(*_resumed(resume), resume=True, view=view)
         elif protocol is None:
             raise ArgumentError("name a protocol file (or --resume SESSION)")
         else:
@@ -61,8 +69,10 @@ def run(
             code = _run(plan, out, clock, {"protocol_file": str(protocol.resolve()),
                                            "devices_file": str(devices.resolve())
                                            if devices else None, "clock_mode": clock,
-                                           "operator": operator or _login()},
-                        resume=False)
+                                           "operator": operator or _login(),
+                                           "placement_model": str(placement_model.resolve())
+                                           if placement_model else None},
+                        resume=False, view=view)
     if code:
         raise typer.Exit(code)
 
@@ -89,16 +99,24 @@ def _resumed(session: Path):
         raise ArgumentError(f"{meta['protocol_file']}: the protocol, its testbed or its device "
                             "profile changed since the session started; resume needs them as "
                             "they were (or start a new session)")
-    given = {k: meta.get(k) for k in ("protocol_file", "devices_file", "clock_mode")}
+    given = {k: meta.get(k) for k in ("protocol_file", "devices_file", "clock_mode",
+                                      "placement_model")}
     return plan, session, meta.get("clock_mode") or "auto", given
 
 
-def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) -> int:
+def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool,
+         view: bool = False) -> int:
     from ..orchestrator import Engine, RunStatus
     from ..recording import Recorder
     from .display import LiveDisplay, grid_of
 
+    if view:
+        from ..viz.rerun_scene import rerun
+
+        rerun()  # not installed: say so now, before any device moves
+
     profile, testbed = plan.profile, plan.testbed
+    placement = _placement(plan, given.get("placement_model"))  # before anything moves
     roles = profile_roles(profile, [s.id for s in testbed.sensors])
     status = RunStatus(protocol=plan.name)
     display = LiveDisplay(status, console, grid=grid_of(testbed))
@@ -131,14 +149,18 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) 
                     "sensors": {r: d.describe().to_dict() for r, d in opened.items()
                                 if r.startswith("sensors.")},
                     "realised_order": [t.index for t in plan.trials]}
+            live = _live_view(stack, testbed, session, "microphone" in opened) if view else None
             recorder = stack.enter_context(Recorder(session, meta=meta, clock=clock,
                                                     resume=resume))
+            if live is not None:
+                recorder.subscribe(live)
             ledger.run(resume=resume, trials=todo)
             limits = {role.partition(".")[2]: float(getattr(entry, "silent_limit", 10.0))
                       for role, entry in roles if role.startswith("sensors.")}
             engine = Engine(plan, opened, clock, recorder, world=world, ledger=ledger,
                             only=todo, confirm=operator.confirm, ask=_held(display, _ask),
-                            progress=print, silent_limits=limits, status=status)
+                            progress=print, silent_limits=limits, status=status,
+                            placement=placement)
             if resume:
                 print(f"resuming {session}: {len(todo)} of {len(plan.trials)} trials to run "
                       f"(trials {', '.join(str(i) for i in todo)})")
@@ -155,6 +177,26 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool) 
                 print(f"run {stopped} before it started", file=sys.stderr)
                 return 1
     return _summary(plan, session, engine, stopped)
+
+
+def _live_view(stack: contextlib.ExitStack, testbed, session: Path, audio: bool):
+    """A live Rerun view of the run, to subscribe to its recorder. Opened before the recorder,
+    so it closes after it (everything recorded has been shown)."""
+    from ..viz.live import open_live_view
+
+    live, where = open_live_view(testbed, session, mics=["array"] if audio else [])
+    print(where)
+    stack.callback(live.close)
+    return live
+
+
+def _placement(plan, model_dir: str | None):
+    """The live placement of the plan's ``purifier: {cell: policy}`` trials (none: ``None``)."""
+    if not any(t.purifier.power and t.purifier.policy for t in plan.trials):
+        return None
+    from ..placement import live_placement
+
+    return live_placement(plan, model_dir)
 
 
 def _summary(plan, session: Path, engine, stopped: str | None) -> int:

@@ -11,7 +11,7 @@ from ..catalog import PURIFIERS
 from ..protocol import load_testbed
 from ..protocol.plan import AcState, CoughSequence, PurifierState, SettleRule, Trial
 from ..protocol.testbed import Testbed
-from .common import ArgumentError, reporting
+from .common import ArgumentError, parse_cell, parse_cough, reporting
 
 app = typer.Typer(help="The simulated testbed on its own.", no_args_is_help=True)
 
@@ -88,28 +88,9 @@ def sps30(
             emulator.close()
 
 
-def _cell(text: str, what: str) -> tuple[int, int]:
-    try:
-        row, col = (int(v) for v in text.split(","))
-    except ValueError:
-        raise ArgumentError(f"{what} {text!r}: write ROW,COL, e.g. 1,2") from None
-    return (row, col)
-
-
 def _conditions(bed: Testbed, cough_cell: str, orientation: str, ac: str, purifier: str,
                 model_name: str, baseline: float, record: float, layout: str) -> Trial:
-    from ..protocol.fields import read_orientation
-
-    if layout not in bed.layout_names:
-        raise ArgumentError(f"--layout {layout!r} is not one of {', '.join(bed.layout_names)}")
-    cell = _cell(cough_cell, "--cough-cell")
-    reason = bed.why_inaccessible(cell, layout)
-    if reason:
-        raise ArgumentError(f"--cough-cell: {reason}")
-    try:
-        heading = read_orientation(orientation)
-    except ValueError as exc:
-        raise ArgumentError(f"--orientation: {exc}") from None
+    cell, heading = parse_cough(bed, cough_cell, orientation, layout)
     for name, value in (("--baseline", baseline), ("--record", record)):
         if not value > 0:
             raise ArgumentError(f"{name} {value:g} s: a duration must be more than zero")
@@ -143,7 +124,7 @@ def _purifier(bed: Testbed, text: str, model_name: str, cough: tuple[int, int],
                             f"{', '.join(PURIFIERS)}")
     model = PURIFIERS[model_name]
     where, _, fan_text = text.partition(":")
-    cell = _cell(where, "--purifier")
+    cell = parse_cell(where, "--purifier")
     reason = bed.why_inaccessible(cell, layout)
     if reason:
         raise ArgumentError(f"--purifier: {reason}")

@@ -104,6 +104,10 @@ class Engine:
     """Per sensor id, seconds without a reading before the run pauses (default 10 s)."""
     only: list[int] | None = None
     """Trial indexes to run (a resumed session); ``None``: all of them."""
+    placement: Any = None
+    """The live placement (:class:`aerosafe_daq.placement.LivePlacement`) of the trials whose
+    purifier cell is ``policy``: Algorithm 1 at each cough heard, the rover driven there, the
+    fan policy after. Without one, such a purifier stays where it stands."""
 
     def __post_init__(self) -> None:
         if self.virtual is None:
@@ -116,6 +120,7 @@ class Engine:
         self._origin = 0.0
         self._notes: list[str] = []
         self._estimates = {t.index: t.max_s for t in estimate(self.plan).trials}
+        self._live, self._placed, self._purifier_baseline = False, None, None
         self.outcomes: list[TrialOutcome] = []
         """The trials ended so far in this run (also when it stopped early)."""
 
@@ -192,6 +197,10 @@ class Engine:
         self._began = self.clock.now_s
         self._eta_rest -= self._estimates.get(trial.index, 0.0)
         self._notes = []
+        self._live = trial.purifier.policy and self.placement is not None
+        self._placed, self._purifier_baseline = None, None
+        if self._live:
+            self.placement.begin(trial)
         settle_s, status = 0.0, "done"
         try:
             self._set_up(trial)
@@ -223,7 +232,10 @@ class Engine:
         self._relays_off()
         self._sampling = False
         note = "; ".join([*self._notes, *([why] if why and why not in self._notes else [])])
-        self.recorder.end_trial(trial.index, status, conditions={"note": note} if note else None)
+        conditions = {"note": note} if note else {}
+        if self._placed is not None:  # where the live placement left the purifier
+            conditions.update(purifier_row=self._placed[0], purifier_col=self._placed[1])
+        self.recorder.end_trial(trial.index, status, conditions=conditions or None)
         if self.ledger is not None:
             self.ledger.trial_end(trial.index, status, note)
         return note
@@ -284,6 +296,9 @@ class Engine:
             if self.status.phase != "cough":
                 self._phase("cough", trial.cough.span_s)
             self._switch(trial, action, self._origin + action.t_s)
+            if trial.purifier.policy and action.role == "cougher.compressor" \
+                    and action.command == "off":
+                self._cough_heard(trial)
         self._phase("record", trial.record_s)
         self._advance(self._origin + trial.record_s, trial)
         baseline = {}
@@ -305,6 +320,74 @@ class Engine:
         if action.role == "cougher.compressor" and on:
             self.recorder.mark_cough(host_ns=sent,
                                      number=int(action.detail.split()[1].split("/")[0]))
+
+    # ---- the live placement (docs/placement.md) ---------------------------------------------
+    def _cough_heard(self, trial: Trial, cough: Any = None) -> None:
+        """A cough of a policy trial is over: Algorithm 1 chooses a cell, the purifier rover
+        drives there, the fan is set; each recorded. ``cough`` is a
+        :class:`~aerosafe_daq.placement.CoughHeard`; by default the engine's own cough (the
+        seam for a microphone detector, which would pass its time and localized cell)."""
+        if not self._live:
+            if "no placement policy" not in "".join(self._notes):
+                self._notes.append("no placement policy given: the purifier stayed in place")
+                self.recorder.event("placement", "none", self._notes[-1], trial=trial.index)
+            return
+        from ..placement.live import CoughHeard
+
+        live = self.placement
+        if cough is None:
+            cough = CoughHeard(self.clock.now_s - self._origin, tuple(trial.cough_cell),
+                               trial.orientation, "event")
+        if live.sensor is not None and self._purifier_baseline is None:
+            values = self._acq.readings(live.sensor, until_s=self._origin - trial.cough.fog_s)
+            self._purifier_baseline = float(np.median(values)) if values else None
+        role = "purifier.rover"
+        try:
+            here = tuple(self._device(role).pose().cell)
+            decision = live.heard(trial, cough, here)
+            self.recorder.event("placement", "decision", {**decision.to_dict(),
+                                "heard": cough.source, "t_s": round(cough.t_s, 3)},
+                                trial=trial.index)
+            if decision.cell != here:
+                detail = f"cell {list(decision.cell)} (policy)"
+                self.recorder.event(role, "goto", detail, trial=trial.index)
+                self._goto("purifier", decision.cell, "N")
+                self.recorder.event(role, "ack", detail, trial=trial.index)
+                if self.virtual:  # the trip took virtual time with no sample: not a silence
+                    self._acq.forgive()
+            self._placed = decision.cell
+        except DeviceError as exc:
+            self.recorder.event(role, "error", str(exc), trial=trial.index)
+            raise _TrialEnd("aborted", f"placement: {exc}") from exc
+        except AerosafeError as exc:  # a model that cannot answer: keep recording
+            self._notes.append(f"placement failed: {exc}")
+            self.recorder.event("placement", "error", str(exc), trial=trial.index)
+            return
+        command = live.fan_after_cough()
+        if command is not None:
+            self._fan_set(trial, command)
+
+    def _fan_tick(self, trial: Trial) -> None:
+        """The live placement's fan policy (each time the engine looks)."""
+        live, excess = self.placement, None
+        if live.sensor is not None and self._purifier_baseline is not None:
+            value = self._acq.latest().get(live.sensor)
+            excess = None if value is None else value - self._purifier_baseline
+        command = live.fan(self.clock.now_s - self._origin, excess)
+        if command is not None:
+            self._fan_set(trial, command)
+
+    def _fan_set(self, trial: Trial, command: Any) -> None:
+        detail = f"on, fan {command.fan}" if command.power else "off"
+        self.recorder.event("purifier.fan", "set", {"detail": detail, "reason": command.reason},
+                            trial=trial.index)
+        try:
+            self._device("purifier.fan").set(command.power, command.fan)
+        except DeviceError as exc:  # the fan policy saves power; the trial goes on
+            self._notes.append(f"fan policy: {exc}")
+            self.recorder.event("purifier.fan", "error", str(exc), trial=trial.index)
+            return
+        self.recorder.event("purifier.fan", "ack", detail, trial=trial.index)
 
     def _settle(self, trial: Trial, baseline: dict[str, float]) -> float:
         """Sample on until every sensor is back within the band for the hold, or timeout."""
@@ -371,6 +454,8 @@ class Engine:
             stale = ({s: now - st.last_seen_s for s, st in self._acq.sensors.items()
                       if now - st.last_seen_s > STALE_S} if self._sampling else {})
             self.status.update(now_s=now, eta_s=self._eta_rest + left, stale=stale)
+            if self._live and self._sampling:
+                self._fan_tick(trial)
 
     def _check(self, trial: Trial) -> float:
         """Act on a stop or pause request or a silent sensor; the seconds the run paused."""
