@@ -25,13 +25,18 @@ $(VENV)/.stamp-demo: pyproject.toml | $(BIN)/python
 	touch $@
 
 $(VENV)/.stamp-dev: pyproject.toml | $(BIN)/python
-	$(PIP) install --quiet -e '.[dev,plot,hw]'
+	$(PIP) install --quiet -e '.[dev,plot,hw,ml,viz]'
 	touch $@
 
 demo: $(VENV)/.stamp-demo
 	$(BIN)/aerosafe validate protocols/*.yaml
 	$(BIN)/aerosafe plan protocols/quickstart.yaml
-	$(BIN)/aerosafe run protocols/quickstart.yaml
+	rm -rf datasets/demo-quickstart runs/demo-compartment
+	$(BIN)/aerosafe run protocols/quickstart.yaml --out datasets/demo-quickstart
+	$(BIN)/aerosafe analyze datasets/demo-quickstart
+	$(BIN)/aerosafe train --data datasets/sample --model compartment --out runs/demo-compartment
+	$(BIN)/aerosafe place --model runs/demo-compartment --cough-cell 1,1 --orientation N \
+		--purifier-at 0,0
 	$(BIN)/aerosafe sim trial --cough-cell 1,1 --orientation N --ac on:low --purifier 0,1:3 \
 		--out datasets/demo-trial.parquet --plot datasets/demo-trial.png
 
