@@ -7,10 +7,12 @@ is the world's SimClock: a rover's trip or a relay pulse advances virtual time.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 
 import numpy as np
 
+from ..sim.sources import mouth_position
 from ..sim.world import RELAYS, SimError, World
 from .base import (
     AudioBlock,
@@ -24,6 +26,8 @@ from .base import (
     PurifierStatus,
 )
 from .registry import DeviceContext
+
+log = logging.getLogger(__name__)
 
 SPS30_PERIOD_S = 1.0
 CLEANING_S = 10.0
@@ -204,12 +208,15 @@ class SimAc(SimDevice):
 
 
 class SimMicrophone(SimDevice):
-    """The array's channels as virtual time passes: room background noise for now (the
-    cough's sound in the room is the audio stage's to render)."""
+    """The array's channels as virtual time passes: room background noise, plus each cough's
+    sound from the cougher's mouth, rendered to the testbed's array by
+    :func:`aerosafe_daq.audio.render.render_at_array` (RT60 0.4 s; without pyroomacoustics,
+    or without ``microphone:`` in the testbed, the coughs are silent)."""
 
     samplerate = 16000
     channels = 4
     NOISE_RMS = 30.0  # int16 counts: a quiet room
+    COUGH_PEAK = 8000.0  # int16 counts at the loudest microphone: a cough at 1-2 m
 
     def __init__(self, role: str, settings, context: DeviceContext):
         super().__init__(role, settings, context)
@@ -218,6 +225,9 @@ class SimMicrophone(SimDevice):
         self._start_s = 0.0
         self._rng = np.random.default_rng(self.world.seed + 101)
         self.block = 1600
+        self._sounds: list[tuple[int, np.ndarray]] = []  # (first frame, (frames, channels))
+        self._seen_releases = 0
+        self._cough_cache: dict[tuple, np.ndarray | None] = {}
 
     def start(self, callback: Callable[[AudioBlock], None]) -> None:
         self._require()
@@ -225,16 +235,58 @@ class SimMicrophone(SimDevice):
         self._frames = 0
         self._start_s = self.clock.now_s
         self._start_ns = self.clock.monotonic_ns()
+        self._sounds, self._seen_releases = [], len(self.world.releases)
         self.world.audio_listeners.append(self._render)
 
     def _render(self, now_s: float) -> None:
+        for release in self.world.releases[self._seen_releases:]:
+            sound = self._cough_sound()
+            if sound is not None:
+                at = round((release.time_s - self._start_s) * self.samplerate)
+                self._sounds.append((max(at, self._frames), sound))
+        self._seen_releases = len(self.world.releases)
         due = int((now_s - self._start_s) * self.samplerate)
         while self._callback is not None and due - self._frames >= self.block:
-            noise = self._rng.normal(0, self.NOISE_RMS, (self.block, self.channels))
+            audio = self._rng.normal(0, self.NOISE_RMS, (self.block, self.channels))
+            audio += self._sound_in(self._frames, self.block)
             adc_ns = self._start_ns + round(self._frames / self.samplerate * 1e9)
-            block = AudioBlock(noise.astype(np.int16), adc_ns, self._frames)
+            block = AudioBlock(np.clip(audio, -32768, 32767).astype(np.int16), adc_ns,
+                               self._frames)
             self._frames += self.block
             self._callback(block)
+
+    def _sound_in(self, first: int, frames: int) -> np.ndarray:
+        """The coughs' sound over frames ``first`` to ``first + frames``; finished ones go."""
+        out = np.zeros((frames, self.channels))
+        for start, sound in self._sounds:
+            lo, hi = max(first, start), min(first + frames, start + len(sound))
+            if lo < hi:
+                out[lo - first:hi - first] += sound[lo - start:hi - start]
+        self._sounds = [(s, x) for s, x in self._sounds if s + len(x) > first + frames]
+        return out
+
+    def _cough_sound(self) -> np.ndarray | None:
+        """``(frames, channels)`` counts of a cough from where the cougher stands (cached)."""
+        testbed = self.world.testbed
+        where = self.world.agents.get("cougher")
+        if where is None or testbed.microphone is None \
+                or testbed.microphone.channels != self.channels:
+            return None
+        if where not in self._cough_cache:
+            try:
+                from ..audio.render import LEAD_S, cough_burst, render_at_array
+                mouth = mouth_position(testbed, *where, self.world.mouth_height_m)
+                audio = render_at_array(cough_burst(self.samplerate, seed=self.world.seed),
+                                        tuple(mouth), testbed, self.samplerate, snr_db=None)
+            except ImportError:
+                log.warning("%s: coughs are silent in the sim without pyroomacoustics "
+                            "(pip install pyroomacoustics)", self.role)
+                audio = None
+            if audio is not None:
+                audio = audio[:, round(LEAD_S * self.samplerate):].T
+                audio *= self.COUGH_PEAK / np.abs(audio).max()
+            self._cough_cache[where] = audio
+        return self._cough_cache[where]
 
     def stop(self) -> None:
         if self._render in self.world.audio_listeners:

@@ -12,5 +12,6 @@ purifier:
   fan: {driver: sim, model: core-200s}
 ac: {driver: sim}
 # The simulated testbed with its 4-microphone array: like sim.yaml, plus the audio (room
-# background only for now; about 130 kB per simulated second into the MCAP and the FLACs).
+# background and, with the audio extra, each cough rendered at the array; about 130 kB per
+# simulated second into the MCAP and the FLACs).
 microphone: {driver: sim}

@@ -12,6 +12,7 @@ purifier:
   rover: {driver: sim, speed: 0.2 m/s}
   fan: {driver: sim, model: core-200s}
 ac: {driver: sim}
-# The simulated 4-microphone array renders room background only for now (about 130 kB of
-# audio per simulated second, into the MCAP and audio/trial-NNNN.flac). Uncomment to record it.
+# The simulated 4-microphone array renders room background and, with the audio extra, each
+# cough (about 130 kB of audio per simulated second, into the MCAP and audio/trial-NNNN.flac).
+# Uncomment to record it.
 # microphone: {driver: sim}
