@@ -6,6 +6,7 @@ import typer
 
 from .. import __version__
 from . import agent as agent_commands
+from . import cough as cough_commands
 from . import devices as devices_commands
 from . import models as models_commands
 from . import placement as placement_commands
@@ -51,6 +52,7 @@ residence_commands.register(app)
 models_commands.register(app)
 placement_commands.register(app)
 view_commands.register(app)
+cough_commands.register(app)
 
 
 def main() -> None:
