@@ -51,6 +51,10 @@ def run(
         None, "--placement-model", help="Run folder of the model Algorithm 1 uses in the "
         "purifier: {cell: policy} trials (default: the built-in compartment model of "
         "chamber-3x3)."),
+    cough_model: Path | None = typer.Option(
+        None, "--cough-model", help="Run folder of aerosafe cough train: detect coughs live "
+        "in the microphone's audio (events microphone/cough_detected) and place the policy "
+        "trials' purifier from the cells they are heard from."),
 ) -> None:
     """Run every trial of a protocol on its devices and record the session."""
     with reporting():
@@ -58,7 +62,7 @@ def run(
             raise ArgumentError(f"--clock {clock!r}: use one of {', '.join(CLOCKS)}")
         if resume is not None:
             if protocol is not None or out is not None or devices is not None \
-                    or placement_model is not None:
+                    or placement_model is not None or cough_model is not None:
                 raise ArgumentError("--resume takes the session folder only: the protocol, "
                                     "devices and clock are the session's own")
             code = _run(*_resumed(resume), resume=True, view=view)
@@ -71,7 +75,9 @@ def run(
                                            if devices else None, "clock_mode": clock,
                                            "operator": operator or _login(),
                                            "placement_model": str(placement_model.resolve())
-                                           if placement_model else None},
+                                           if placement_model else None,
+                                           "cough_model": str(cough_model.resolve())
+                                           if cough_model else None},
                         resume=False, view=view)
     if code:
         raise typer.Exit(code)
@@ -100,7 +106,7 @@ def _resumed(session: Path):
                             "profile changed since the session started; resume needs them as "
                             "they were (or start a new session)")
     given = {k: meta.get(k) for k in ("protocol_file", "devices_file", "clock_mode",
-                                      "placement_model")}
+                                      "placement_model", "cough_model")}
     return plan, session, meta.get("clock_mode") or "auto", given
 
 
@@ -160,7 +166,9 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool,
             engine = Engine(plan, opened, clock, recorder, world=world, ledger=ledger,
                             only=todo, confirm=operator.confirm, ask=_held(display, _ask),
                             progress=print, silent_limits=limits, status=status,
-                            placement=placement)
+                            placement=placement,
+                            cough_detector=_cough_detector(given.get("cough_model"), opened,
+                                                           testbed, recorder, clock))
             if resume:
                 print(f"resuming {session}: {len(todo)} of {len(plan.trials)} trials to run "
                       f"(trials {', '.join(str(i) for i in todo)})")
@@ -188,6 +196,21 @@ def _live_view(stack: contextlib.ExitStack, testbed, session: Path, audio: bool)
     print(where)
     stack.callback(live.close)
     return live
+
+
+def _cough_detector(model_dir: str | None, opened: dict, testbed, recorder, clock):
+    """The live cough detector of ``--cough-model`` on the microphone (none: ``None``)."""
+    if not model_dir:
+        return None
+    mic = opened.get("microphone")
+    if mic is None:
+        raise ArgumentError("--cough-model needs a microphone in the device profile (e.g. "
+                            "devices/sim-audio.yaml)")
+    from ..audio.live import LiveDetector
+    from ..clock import SimClock
+
+    return LiveDetector.from_run(model_dir, mic.samplerate, testbed=testbed, recorder=recorder,
+                                 threaded=not isinstance(clock, SimClock))
 
 
 def _placement(plan, model_dir: str | None):

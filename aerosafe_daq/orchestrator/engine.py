@@ -108,6 +108,10 @@ class Engine:
     """The live placement (:class:`aerosafe_daq.placement.LivePlacement`) of the trials whose
     purifier cell is ``policy``: Algorithm 1 at each cough heard, the rover driven there, the
     fan policy after. Without one, such a purifier stays where it stands."""
+    cough_detector: Any = None
+    """The live cough detector (:class:`aerosafe_daq.audio.live.LiveDetector`) fed the
+    microphone's blocks; with one, a policy trial's placement follows the coughs it hears
+    (``CoughHeard(source="microphone")``), not the engine's own cough events."""
 
     def __post_init__(self) -> None:
         if self.virtual is None:
@@ -154,7 +158,9 @@ class Engine:
         try:
             self._acq.start()
             if mic is not None:
-                mic.start(lambda block: self.recorder.audio("array", block, mic.samplerate))
+                if self.cough_detector is not None:
+                    self.cough_detector.start()
+                mic.start(lambda block: self._on_audio(block, mic.samplerate))
             for step in self.plan.steps:
                 if isinstance(step, Prompt):
                     if step.before_trial in todo or (step.before_trial >= len(self.plan.trials)
@@ -172,6 +178,8 @@ class Engine:
             if mic is not None:
                 with contextlib.suppress(DeviceError):
                     mic.stop()
+                if self.cough_detector is not None:
+                    self.cough_detector.stop()
             self._acq.stop()
             sys.setswitchinterval(switch)
             self.status.update(phase="done", trial=None, phase_ends_s=None)
@@ -297,7 +305,7 @@ class Engine:
                 self._phase("cough", trial.cough.span_s)
             self._switch(trial, action, self._origin + action.t_s)
             if trial.purifier.policy and action.role == "cougher.compressor" \
-                    and action.command == "off":
+                    and action.command == "off" and self.cough_detector is None:
                 self._cough_heard(trial)
         self._phase("record", trial.record_s)
         self._advance(self._origin + trial.record_s, trial)
@@ -366,6 +374,23 @@ class Engine:
         command = live.fan_after_cough()
         if command is not None:
             self._fan_set(trial, command)
+
+    def _on_audio(self, block: Any, samplerate: int) -> None:
+        """The microphone's callback: the block into the recording and the cough detector."""
+        self.recorder.audio("array", block, samplerate)
+        if self.cough_detector is not None:
+            self.cough_detector.feed(block)
+
+    def _heard_by_microphone(self, trial: Trial) -> None:
+        """The coughs the detector heard since the last look: in a policy trial, each
+        localized one goes to the live placement (the detector recorded them all)."""
+        from ..placement.live import CoughHeard
+
+        for cough in self.cough_detector.take():
+            if not (trial.purifier.policy and self._sampling) or cough.cell is None:
+                continue
+            self._cough_heard(trial, CoughHeard(cough.t_s - self._origin, tuple(cough.cell),
+                                                trial.orientation, "microphone"))
 
     def _fan_tick(self, trial: Trial) -> None:
         """The live placement's fan policy (each time the engine looks)."""
@@ -456,6 +481,8 @@ class Engine:
             self.status.update(now_s=now, eta_s=self._eta_rest + left, stale=stale)
             if self._live and self._sampling:
                 self._fan_tick(trial)
+            if self.cough_detector is not None:
+                self._heard_by_microphone(trial)
 
     def _check(self, trial: Trial) -> float:
         """Act on a stop or pause request or a silent sensor; the seconds the run paused."""
