@@ -100,8 +100,9 @@ def residence_metrics(t: np.ndarray, c: np.ndarray,
 
 
 def _block_metrics(t: np.ndarray, c: np.ndarray, params: ResidenceParams) -> dict:
+    c = np.ascontiguousarray(c)  # row-major blocks gather by flat index; a no-op for most
     m = c.shape[0]
-    baseline, noise = _baseline(c[:, t < 0], params.hampel_k)
+    baseline, noise = _baseline(c[:, :int(np.searchsorted(t, 0.0))], params.hampel_k)
     delta = np.maximum(params.k_sd * noise, params.floor_ug_m3)
 
     j0 = int(np.searchsorted(t, 0.0, side="left"))
@@ -114,11 +115,11 @@ def _block_metrics(t: np.ndarray, c: np.ndarray, params: ResidenceParams) -> dic
                 "returned": np.zeros(m, bool), "fit_points": np.zeros(m, np.int64),
                 "delta": delta, "k_range": np.full(m, "none")}
     complete = np.isfinite(ca.sum(axis=1))  # one read-only pass; most rows have no gap
+    ip = _peak_index(c, j0)
     if complete.all():
-        has, ip = complete, ca.argmax(axis=1)
-        last_valid = np.full(m, n - 1)
+        has, last_valid = complete, np.full(m, n - 1)
     else:
-        ip, has, last_valid = ca.argmax(axis=1), complete.copy(), np.full(m, n - 1)
+        has, last_valid = complete.copy(), np.full(m, n - 1)
         gappy = np.flatnonzero(~complete)  # only these rows pay for the NaN handling
         valid = np.isfinite(ca[gappy])
         has[gappy] = valid.any(axis=1)
@@ -142,11 +143,22 @@ def _block_metrics(t: np.ndarray, c: np.ndarray, params: ResidenceParams) -> dic
         t_mean = np.where(area > 0, moment / area, np.nan)
         tau = np.where((area > 0) & (peak_excess > 0), area / peak_excess, np.nan)
 
-    k, points, k_range = _decay(ta, ca, ip, baseline, peak_excess, delta, params)
+    k, points, k_range = _decay(ta, c, j0, ip, baseline, peak_excess, delta, params)
     return {"baseline": baseline, "noise": noise, "peak": peak, "t_peak_s": t_peak,
             "mrt_s": np.where(returned, mrt, np.nan), "t_mean_s": t_mean, "tau_s": tau,
             "decay_per_h": k, "returned": returned, "fit_points": points, "delta": delta,
             "k_range": k_range}
+
+
+def _peak_index(c: np.ndarray, j0: int) -> np.ndarray:
+    """Column (from ``j0``) of each row's highest sample at or after ``j0``: one pass over
+    the whole contiguous rows (several times faster than over the column slice), the slice
+    only for rows whose maximum lies before ``j0`` (a spike or a NaN in the baseline)."""
+    ip = c.argmax(axis=1) - j0
+    early = np.flatnonzero(ip < 0)
+    if early.size:
+        ip[early] = c[early, j0:].argmax(axis=1)
+    return ip
 
 
 def time_to_baseline(t: np.ndarray, excess: np.ndarray, delta: np.ndarray | float,
@@ -365,9 +377,10 @@ def _bound(per_row: np.ndarray) -> np.ndarray | float:
     return float(first) if (per_row == first).all() else per_row[:, None]
 
 
-def _log_slope(t, c, baseline, use) -> tuple[np.ndarray, np.ndarray]:
+def _log_slope(t, c, col0, baseline, use) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares slope of ``ln(c - baseline)`` on ``t`` over the ``use`` samples of each
-    row, and how many there were. Only those samples are gathered (a fraction of the window),
+    row, and how many there were; ``use`` covers the columns from ``col0`` of the contiguous
+    ``c``. Only those samples are gathered (a fraction of the window),
     so the logarithm and the sums run over them alone: rows in order, each row's samples one
     run, summed by ``reduceat`` over the rows that have any."""
     m, width = use.shape
@@ -377,10 +390,10 @@ def _log_slope(t, c, baseline, use) -> tuple[np.ndarray, np.ndarray]:
         return np.full(m, np.nan), points
     rows = np.repeat(np.arange(m), points)
     cols = flat - rows * width
-    window = np.ascontiguousarray(c)  # c is a column slice; its copy gathers by flat index
     tc = t[cols] - (t.mean() if t.size else 0.0)  # centred for the sums' precision
     with np.errstate(invalid="ignore", divide="ignore"):
-        y = np.log(np.fmax(window.ravel()[flat] - baseline[rows], np.finfo(float).tiny))
+        at = flat + rows * (c.shape[1] - width) + col0  # the same samples in the whole rows
+        y = np.log(np.fmax(c.ravel()[at] - baseline[rows], np.finfo(float).tiny))
         some = points > 0
         starts = (np.cumsum(points) - points)[some]  # strictly increasing: one run per row
         st, stt, sy, sty = (np.zeros(m) for _ in range(4))
@@ -389,20 +402,22 @@ def _log_slope(t, c, baseline, use) -> tuple[np.ndarray, np.ndarray]:
         return (points * sty - st * sy) / (points * stt - st * st), points
 
 
-def _decay(t, c, ip, baseline, peak_excess, delta, params: ResidenceParams):
+def _decay(t, c, j0, ip, baseline, peak_excess, delta, params: ResidenceParams):
+    """The decay rate of each row; ``c`` is the whole contiguous block and ``t``, ``ip`` count
+    from its column ``j0`` (the release)."""
     m = c.shape[0]
     # the reading in the sensor range and above the baseline (so the log is defined)
     lower = np.fmax(np.full(m, params.fit_lower), np.nextafter(baseline, np.inf))
-    use, a, b = _fit_window(c, ip, lower, np.full(m, params.fit_upper))
-    slope, points = _log_slope(t[a:b], c[:, a:b], baseline, use)
+    use, a, b = _fit_window(c[:, j0:], ip, lower, np.full(m, params.fit_upper))
+    slope, points = _log_slope(t[a:b], c, j0 + a, baseline, use)
     use_sensor = points >= MIN_FIT_POINTS
     if not use_sensor.all():
         rows = ~use_sensor
-        share, base = peak_excess[rows], baseline[rows]
+        share, base, sub = peak_excess[rows], baseline[rows], c[rows]
         low = np.maximum(PEAK_RANGE_LOWER_DELTAS * delta[rows], PEAK_RANGE_LOWER_SHARE * share)
-        use, a, b = _fit_window(c[rows], ip[rows], base + np.maximum(low, np.finfo(float).tiny),
+        use, a, b = _fit_window(sub[:, j0:], ip[rows], base + np.maximum(low, np.finfo(float).tiny),
                                 base + PEAK_RANGE_UPPER * share)
-        slope[rows], points[rows] = _log_slope(t[a:b], c[rows, a:b], base, use)
+        slope[rows], points[rows] = _log_slope(t[a:b], sub, j0 + a, base, use)
     ok = points >= MIN_FIT_POINTS
     k = np.where(ok, -slope * 3600.0, np.nan)
     k_range = np.where(use_sensor, "sensor", np.where(ok, "peak", "none"))
