@@ -84,9 +84,7 @@ def models(
     with reporting():
         from ..models import evaluate
 
-        chosen = evaluate.model_names(names)
-        evaluate.check_extra(chosen)
-        evaluate.check_config(config)
+        chosen = _chosen(evaluate, names, config)
         trials = _load(data, size)
         start = time.perf_counter()
         with progress_bar("cross-validating") as tick:
@@ -98,14 +96,9 @@ def models(
                 "excess; MRTE in s).\n\n"
                 + evaluate.markdown(evaluate.TABLE2_HEADER, map(evaluate.table2_cells, results)))
         written = evaluate.write_results(results, out, "table2", text, meta)
-    if as_json:
-        print(json.dumps(evaluate.plain({"results": [{k: r[k] for k in JSON_KEYS}
-                                                     for r in results]})))
-        print(f"wrote {', '.join(map(str, written))}", file=sys.stderr)
-        return
-    _print(evaluate.TABLE2_HEADER, map(evaluate.table2_cells, results),
-           f"Table II: {folds}-fold cross-validation, {len(trials)} trials")
-    print(f"wrote {', '.join(map(str, written))}")
+    _report(evaluate, [{k: r[k] for k in JSON_KEYS} for r in results] if as_json else None,
+            written, evaluate.TABLE2_HEADER, map(evaluate.table2_cells, results),
+            f"Table II: {folds}-fold cross-validation, {len(trials)} trials")
 
 
 @evaluate_app.command("adaptation")
@@ -128,9 +121,7 @@ def adaptation(
     with reporting():
         from ..models import evaluate
 
-        chosen = evaluate.model_names(names)
-        evaluate.check_extra(chosen)
-        evaluate.check_config(config)
+        chosen = _chosen(evaluate, names, config)
         ks = _shots(shots)
         trials = _load(data, size)
         with progress_bar("adapting") as tick:
@@ -141,13 +132,27 @@ def adaptation(
         text = (f"Adaptation from the setup {meta['reference']} ({len(trials)} trials).\n\n"
                 + evaluate.markdown(evaluate.TABLE3_HEADER, map(evaluate.table3_cells, rows)))
         written = evaluate.write_results(rows, out, "table3", text, meta)
-    if as_json:
-        print(json.dumps(evaluate.plain({"results": rows})))
-        print(f"wrote {', '.join(map(str, written))}", file=sys.stderr)
+    _report(evaluate, rows if as_json else None, written, evaluate.TABLE3_HEADER,
+            map(evaluate.table3_cells, rows), f"Table III: adaptation from {meta['reference']}")
+
+
+def _chosen(evaluate, names: str, config: str) -> list[str]:
+    """The models named on the command line, checked for their extra and the config."""
+    chosen = evaluate.model_names(names)
+    evaluate.check_extra(chosen)
+    evaluate.check_config(config)
+    return chosen
+
+
+def _report(evaluate, json_rows: list | None, written, header, cells, title: str) -> None:
+    """``{"results": json_rows}`` alone on stdout when given, else the table; then the files."""
+    files = f"wrote {', '.join(map(str, written))}"
+    if json_rows is not None:
+        print(json.dumps(evaluate.plain({"results": json_rows})))
+        print(files, file=sys.stderr)
         return
-    _print(evaluate.TABLE3_HEADER, map(evaluate.table3_cells, rows),
-           f"Table III: adaptation from {meta['reference']}")
-    print(f"wrote {', '.join(map(str, written))}")
+    _print(header, cells, title)
+    print(files)
 
 
 @evaluate_app.command("score")

@@ -1,5 +1,5 @@
-"""``aerosafe train`` and ``aerosafe evaluate`` on the shipped sample dataset (or, without it, a
-quickstart session recorded on the sim), with the tiny configuration; and their errors."""
+"""``aerosafe train`` and ``aerosafe evaluate`` on the shipped sample dataset, with the tiny
+configuration; and their errors."""
 
 from __future__ import annotations
 
@@ -11,22 +11,17 @@ import pytest
 from typer.testing import CliRunner
 
 from aerosafe_daq.cli import app
-from tests.conftest import PROTOCOLS, REPO
+from tests.conftest import REPO
 
 SAMPLE = REPO / "datasets" / "sample"
 KEYS = ["model", "residual", "mae", "mse", "rho", "mrte_s"]
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
-    """The sample dataset, or a three-trial sim session when the sample is not there."""
-    if any(SAMPLE.glob("*/session.json")):
-        return SAMPLE
-    out = tmp_path_factory.mktemp("models") / "quickstart"
-    result = CliRunner().invoke(app, ["run", str(PROTOCOLS / "quickstart.yaml"),
-                                      "--out", str(out)])
-    assert result.exit_code == 0, result.output
-    return out
+def data() -> Path:
+    """The shipped sample dataset (its adaptation session holds the changed setups)."""
+    assert any(SAMPLE.glob("*/session.json")), f"{SAMPLE} is part of the repository"
+    return SAMPLE
 
 
 @pytest.fixture(scope="module")
@@ -88,8 +83,6 @@ def test_evaluate_models_prints_the_table_ii_layout(data, tmp_path):
 def test_evaluate_adaptation_gives_zero_and_two_shot_rows(data, tmp_path):
     result = invoke("evaluate", "adaptation", "--data", str(data), "--models", "comp-lstm",
                     "--config", "tiny", "--repeats", "1", "--json", "--out", str(tmp_path))
-    if "only the setup" in result.output:
-        pytest.skip("the data holds no changed setup")
     assert result.exit_code == 0, result.output
     rows = json.loads(result.stdout)["results"]
     assert rows[0]["change"] == "-"
