@@ -1,4 +1,5 @@
-"""Shared fixtures: a scratch folder laid out like ``protocols/`` for writing test files."""
+"""Shared fixtures: a scratch folder laid out like ``protocols/`` for writing test files, and a
+Mosquitto broker on loopback."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from aerosafe_daq.errors import ProtocolError
+from tests.mqtt_broker import Broker, mosquitto_path
 
 REPO = Path(__file__).resolve().parents[1]
 PROTOCOLS = REPO / "protocols"
@@ -49,6 +51,15 @@ class Lab:
 @pytest.fixture
 def lab(tmp_path: Path) -> Lab:
     return Lab(tmp_path)
+
+
+@pytest.fixture
+def broker(tmp_path: Path):
+    """A started anonymous :class:`~tests.mqtt_broker.Broker` on 127.0.0.1, stopped after."""
+    if mosquitto_path() is None:
+        pytest.skip("needs the mosquitto broker: install the Debian package mosquitto (CI does)")
+    with Broker(tmp_path / "broker") as started:
+        yield started
 
 
 def line_of(path: Path, snippet: str) -> int:

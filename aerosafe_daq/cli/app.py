@@ -9,6 +9,7 @@ from . import agent as agent_commands
 from . import cough as cough_commands
 from . import devices as devices_commands
 from . import models as models_commands
+from . import node as node_commands
 from . import placement as placement_commands
 from . import plan as plan_commands
 from . import residence as residence_commands
@@ -47,6 +48,7 @@ run_commands.register(app)
 sim_commands.register(app)
 devices_commands.register(app)
 agent_commands.register(app)
+node_commands.register(app)
 session_commands.register(app)
 residence_commands.register(app)
 models_commands.register(app)

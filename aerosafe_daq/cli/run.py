@@ -24,6 +24,7 @@ from ..devices.registry import context_for, open_device, profile_roles
 from ..orchestrator.engine import EngineError, RunTerminated
 from ..orchestrator.ledger import LEDGER_NAME, Ledger
 from ..protocol import load_protocol
+from ..remote.client import links
 from .common import ArgumentError, console, reporting
 
 CLOCKS = ("auto", "sim", "real")
@@ -155,9 +156,21 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool,
                     "sensors": {r: d.describe().to_dict() for r, d in opened.items()
                                 if r.startswith("sensors.")},
                     "realised_order": [t.index for t in plan.trials]}
+            remote = links(opened)
+            if remote:
+                meta["nodes"] = {name: {"broker": link.config.url, "boot": node.boot,
+                                        "clock_offset_ns": node.offset_ns,
+                                        "rtt_ns": node.rtt_ns}
+                                 for link in remote for name, node in link.nodes.items()
+                                 if node.users}
             live = _live_view(stack, testbed, session, "microphone" in opened) if view else None
             recorder = stack.enter_context(Recorder(session, meta=meta, clock=clock,
                                                     resume=resume))
+            for link in remote:  # nodes going offline and back, clock probes: events
+                link.listeners.append(lambda source, kind, value, r=recorder:
+                                      r.event(source, kind, value))
+            for name, info in meta.get("nodes", {}).items():
+                recorder.event(f"nodes.{name}", "clock", info)
             if live is not None:
                 recorder.subscribe(live)
             ledger.run(resume=resume, trials=todo)

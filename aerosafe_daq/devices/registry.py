@@ -37,6 +37,11 @@ BUILTIN: dict[tuple[str, str], str] = {
     ("ac", "relay-gpio"): "aerosafe_daq.devices.ac:RelayAc",
     ("microphone", "sim"): "aerosafe_daq.devices.sim:SimMicrophone",
     ("microphone", "sounddevice"): "aerosafe_daq.devices.microphone:SoundDeviceMicrophone",
+    ("sensor", "node"): "aerosafe_daq.remote.client:NodeSensor",
+    ("relay", "node"): "aerosafe_daq.remote.client:NodeRelay",
+    ("rover", "node"): "aerosafe_daq.remote.client:NodeRover",
+    ("purifier", "node"): "aerosafe_daq.remote.client:NodePurifier",
+    ("ac", "node"): "aerosafe_daq.remote.client:NodeAc",
 }
 
 Factory = Callable[[str, Any, "DeviceContext"], Device]
@@ -54,6 +59,8 @@ class DeviceContext:
     operator: Operator | None = None
     environ: Mapping[str, str] = field(default_factory=lambda: dict(os.environ))
     """Where credentials are looked up (environment variables by default)."""
+    broker: Any = None
+    """The profile's MQTT broker (``remote.wire.BrokerConfig``) for ``node`` devices."""
 
 
 def kind_of(role: str) -> str:
@@ -147,10 +154,14 @@ def context_for(profile: Any, testbed: Any, seed: int = 0, *,
     simulated = profile.all_simulated if real_time is None else not real_time
     clock: Clock = SimClock() if simulated else RealClock()
     world = None
-    if any(entry.driver == "sim" for _, entry in profile_roles(profile)):
+    entries = [*profile.sensors.values(), *(entry for _, entry in profile_roles(profile))]
+    if any(entry.driver == "sim" for entry in entries):  # sensors "*" included
         from ..sim.world import World
 
         if testbed is None:
             raise DeviceError("sim devices need a testbed to simulate (none was given)")
         world = World(testbed, clock=clock, seed=seed)
-    return DeviceContext(clock=clock, world=world)
+    context = DeviceContext(clock=clock, world=world)
+    if getattr(profile, "broker", None) is not None:
+        context.broker = profile.broker.config(context.environ)
+    return context

@@ -120,6 +120,14 @@ class Acquisition:
 
     # -- reading -----------------------------------------------------------------------------
     def _read(self, state: SensorState) -> bool:
+        got = False
+        while self._read_one(state):
+            got = True
+            if not getattr(state.device, "pending", 0):  # a remote sensor's backlog: all now
+                break
+        return got
+
+    def _read_one(self, state: SensorState) -> bool:
         try:
             sample = state.device.read()
         except DeviceError as exc:

@@ -68,6 +68,12 @@ class RunTerminated(EngineError):
     """The process was asked to end (SIGTERM): the trial ends ``interrupted``."""
 
 
+def _unreachable(device: Any) -> str | None:
+    """Why a remote device cannot be reached now (its node is offline), or None."""
+    health = getattr(device, "health", None)
+    return health() if callable(health) else None
+
+
 class _TrialEnd(Exception):
     def __init__(self, status: str, note: str):
         super().__init__(note)
@@ -108,6 +114,9 @@ class Engine:
     """The live placement (:class:`aerosafe_daq.placement.LivePlacement`) of the trials whose
     purifier cell is ``policy``: Algorithm 1 at each cough heard, the rover driven there, the
     fan policy after. Without one, such a purifier stays where it stands."""
+    node_wait_s: float = 600.0
+    """How long a pause for a remote device's node that went offline waits for it to come
+    back (and then resumes by itself) before the operator is asked."""
     cough_detector: Any = None
     """The live cough detector (:class:`aerosafe_daq.audio.live.LiveDetector`) fed the
     microphone's blocks; with one, a policy trial's placement follows the coughs it hears
@@ -125,6 +134,9 @@ class Engine:
         self._notes: list[str] = []
         self._estimates = {t.index: t.max_s for t in estimate(self.plan).trials}
         self._live, self._placed, self._purifier_baseline = False, None, None
+        self._watched = [(role, d) for role, d in self.devices.items()
+                         if callable(getattr(d, "health", None))]
+        """Devices that can tell they are unreachable (remote ones: their node is offline)."""
         self.outcomes: list[TrialOutcome] = []
         """The trials ended so far in this run (also when it stopped early)."""
 
@@ -276,11 +288,18 @@ class Engine:
         for role, detail, act in steps:
             command = "goto" if role.endswith("rover") else "set"
             self.recorder.event(role, command, detail, trial=trial.index)
-            try:
-                act()
-            except DeviceError as exc:
-                self.recorder.event(role, "error", str(exc), trial=trial.index)
-                raise _TrialEnd("aborted", str(exc)) from exc
+            while True:
+                try:
+                    act()
+                    break
+                except DeviceError as exc:
+                    self.recorder.event(role, "error", str(exc), trial=trial.index)
+                    problem = _unreachable(self.devices.get(role))
+                    if problem is None:
+                        raise _TrialEnd("aborted", str(exc)) from exc
+                    # its node went away: wait for it, then do this step again
+                    self._pause(trial, f"{problem}: {role} unreachable",
+                                waiting_for=self.devices[role])
             self.recorder.event(role, "ack", detail, trial=trial.index)
             self._check(trial)
 
@@ -320,7 +339,16 @@ class Engine:
         on = action.command == "on"
         sent = self.clock.monotonic_ns()
         self._relay_on[action.role] = on  # before: a failed switch is still switched off
-        self._device(action.role).set(on)
+        device = self._device(action.role)
+        try:
+            device.set(on)
+        except DeviceError as exc:
+            problem = _unreachable(device)
+            if problem is None:
+                raise
+            self.recorder.event(action.role, "error", str(exc), trial=trial.index)
+            self._pause(trial, f"{problem}: {action.role} unreachable", waiting_for=device)
+            return  # the rest of the sequence goes on after the pause, later by its length
         value = {"detail": action.detail,
                  "scheduled_ns": self.recorder.epoch_ns(round(scheduled_s * 1e9)),
                  "sent_ns": self.recorder.epoch_ns(sent)}
@@ -491,6 +519,12 @@ class Engine:
         if self._pause_asked:
             self._pause_asked = False
             return self._pause(trial, "paused by the operator")
+        for role, device in self._watched:
+            problem = device.health()
+            if problem:
+                why = f"{problem}: {role} unreachable"
+                self.recorder.event("engine", "interlock", why, trial=trial.index)
+                return self._pause(trial, why, waiting_for=device)
         if self._sampling:
             silent = self._acq.silent()
             if silent:
@@ -501,7 +535,7 @@ class Engine:
                 return self._pause(trial, why)
         return 0.0
 
-    def _pause(self, trial: Trial, reason: str) -> float:
+    def _pause(self, trial: Trial, reason: str, waiting_for: Any = None) -> float:
         began = self.clock.now_s
         self._relays_off()
         phase = self.status.phase
@@ -509,7 +543,9 @@ class Engine:
                                      if phase == "cough" else ""))
         self.recorder.event("engine", "paused", reason, trial=trial.index)
         self.status.update(phase="paused", message=reason)
-        answer = self.ask(reason)
+        answer = self._wait_back(waiting_for) if waiting_for is not None else None
+        if answer is None:
+            answer = self.ask(reason)
         if answer not in ANSWERS:
             answer = "abort"
         self.recorder.event("engine", "pause answer", answer, trial=trial.index)
@@ -527,8 +563,33 @@ class Engine:
         self._next_tick += paused
         return paused
 
+    def _wait_back(self, device: Any) -> str | None:
+        """Wait up to ``node_wait_s`` for a remote device to be reachable again: ``resume``
+        when it is (every remote device, and a reading from each remote sensor since), None
+        when it is not (the operator is asked then). A stop request ends the wait."""
+        deadline = self.clock.now_s + self.node_wait_s
+        back_at: float | None = None
+        while self.clock.now_s < deadline:
+            if self._stop_asked:
+                raise RunTerminated(self._stop_asked)
+            if any(d.health() for _, d in self._watched):
+                back_at = None
+            elif back_at is None:
+                back_at = self.clock.now_s
+                self.recorder.event("engine", "device back", device.health() or "reachable")
+            elif self._remote_sensors_read_since(back_at):
+                return "resume"
+            self.clock.sleep(0.1)
+        return None
+
+    def _remote_sensors_read_since(self, since_s: float) -> bool:
+        remote = {role.partition(".")[2] for role, _ in self._watched
+                  if role.startswith("sensors.")}
+        return all(self._acq.sensors[s].last_seen_s > since_s for s in remote
+                   if s in self._acq.sensors)
+
     def _on_sample(self, sensor: str, sample: PmSample) -> None:
-        self.recorder.pm(sensor, sample)
+        self.recorder.pm(sensor, sample, device_ns=getattr(sample, "node_ns", None))
         self.status.reading(sensor, sample.pm2_5)
 
     def _on_sensor_error(self, sensor: str, message: str | None) -> None:

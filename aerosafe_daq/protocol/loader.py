@@ -40,7 +40,7 @@ def load_profile(path: str | Path, testbed: Testbed | None = None,
                  name: str | None = None) -> DeviceProfile:
     source = _mapping(read_yaml(path, name), "a device profile")
     profile, problems = validate(DeviceProfile, source)
-    if profile is not None and testbed is not None:
+    if profile is not None:
         problems += check_profile(profile, source, testbed)
     _raise(problems)
     return profile

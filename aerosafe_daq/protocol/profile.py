@@ -152,15 +152,90 @@ class SoundDeviceMicrophone(Model):
     latency: Duration = "0.1 s"
 
 
+class NodeSettings(Model):
+    """A device served by ``aerosafe node`` on another host, through the profile's broker."""
+
+    driver: Literal["node"]
+    node: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+    """The node's ``--name``."""
+    device: str
+    """The role as the node's own profile names it (``sensors.pm-11``, ``cougher.fog``)."""
+    timeout: PositiveDuration = "5 s"
+    """How long a command waits for the node's answer (a goto: its own timeout on top)."""
+    online: PositiveDuration = "10 s"
+    """How long opening the device waits for the node to be online."""
+
+
+class NodeSensor(NodeSettings, SensorSettings):
+    pass
+
+
+class NodeRelay(NodeSettings):
+    pass
+
+
+class NodeRover(NodeSettings):
+    speed: Speed = DEFAULT_ROVER_SPEED
+    """Used for the duration estimate; the rover reports its own motion."""
+    goto_timeout: PositiveDuration = "60 s"
+
+
+class NodePurifier(NodeSettings, PurifierSettings):
+    pass
+
+
+class NodeAc(NodeSettings):
+    pass
+
+
+class BrokerSettings(Model):
+    """The MQTT broker that remote devices (``driver: node``) are reached through.
+
+    A bare string is the URL. The user name and password come from the environment
+    variables named here, never from the profile."""
+
+    url: Annotated[str, Field(pattern=r"^mqtts?://")]
+    """``mqtt://HOST:PORT``, or ``mqtts://HOST:PORT`` for TLS."""
+    username_env: str = "AEROSAFE_MQTT_USERNAME"
+    password_env: str = "AEROSAFE_MQTT_PASSWORD"
+    ca_certs: str | None = None
+    """CA bundle that signed the broker's certificate (TLS); the system's when unset."""
+    certfile: str | None = None
+    keyfile: str | None = None
+    tls_insecure: bool = False
+    """Accept a certificate for another host name (a test rig only)."""
+    keepalive: PositiveDuration = "2 s"
+    """The broker declares a silent client gone after 1.5 times this."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _url_alone(cls, data: Any) -> Any:
+        if isinstance(data, str):
+            return {"url": data}
+        if isinstance(data, dict) and ({"password", "username"} & set(data)):
+            raise ValueError("credentials never go in a profile: set the environment "
+                             "variables named by username_env/password_env")
+        return data
+
+    def config(self, environ: Any = None) -> Any:
+        from ..remote.wire import BrokerConfig
+
+        return BrokerConfig.from_url(
+            self.url, environ=environ, username_env=self.username_env,
+            password_env=self.password_env, ca_certs=self.ca_certs, certfile=self.certfile,
+            keyfile=self.keyfile, tls_insecure=self.tls_insecure,
+            keepalive_s=max(1, round(float(self.keepalive))))
+
+
 def _by_driver(union: Any) -> Any:
     return Annotated[union, Field(discriminator="driver")]
 
 
-SensorEntry = _by_driver(SimSensor | Sps30Uart | Sps30I2c)
-RelayEntry = _by_driver(SimRelay | LcusRelay | GpioRelay)
-RoverEntry = _by_driver(SimRover | AgentRover)
-PurifierEntry = _by_driver(SimPurifier | VesyncPurifier)
-AcEntry = _by_driver(SimAc | ManualAc | LcusRelay | GpioRelay)
+SensorEntry = _by_driver(SimSensor | Sps30Uart | Sps30I2c | NodeSensor)
+RelayEntry = _by_driver(SimRelay | LcusRelay | GpioRelay | NodeRelay)
+RoverEntry = _by_driver(SimRover | AgentRover | NodeRover)
+PurifierEntry = _by_driver(SimPurifier | VesyncPurifier | NodePurifier)
+AcEntry = _by_driver(SimAc | ManualAc | LcusRelay | GpioRelay | NodeAc)
 MicrophoneEntry = _by_driver(SimMicrophone | SoundDeviceMicrophone)
 
 
@@ -185,6 +260,8 @@ class DeviceProfile(Model):
     purifier: PurifierRoles = PurifierRoles()
     ac: AcEntry | None = None
     microphone: MicrophoneEntry | None = None
+    broker: BrokerSettings | None = None
+    """The MQTT broker of the profile's ``driver: node`` devices (``aerosafe node``)."""
 
     def entry(self, role: str) -> Any:
         """The settings of ``role`` (``"cougher.fog"``, ``"sensors.pm-11"``), or ``None``."""
@@ -206,13 +283,63 @@ class DeviceProfile(Model):
         return all(e.driver == "sim" for e in entries if e is not None)
 
 
-def check_profile(profile: DeviceProfile, source: Source, testbed: Testbed) -> list[Problem]:
-    """Sensors the profile names must exist on the testbed."""
+def check_profile(profile: DeviceProfile, source: Source, testbed: Testbed | None
+                  ) -> list[Problem]:
+    """Sensors the profile names must exist on the testbed; a ``driver: node`` entry must name
+    a device of its own kind, and the profile a broker."""
+    problems = _check_nodes(profile, source)
+    if testbed is None:
+        return problems
     ids = {s.id for s in testbed.sensors}
-    problems = []
     for name in profile.sensors:
         if name != ALL_SENSORS and name not in ids:
             problems.append(source.problem(
                 ("sensors", name), f"sensor {name!r} is not on testbed {testbed.name!r} "
                 f"(its sensors: {', '.join(sorted(ids))})", key=True))
+    return problems
+
+
+def _entries(profile: DeviceProfile) -> list[tuple[tuple[str, ...], str, Any]]:
+    """(path in the file, role, entry) of every entry of the profile."""
+    out = [(("sensors", k), f"sensors.{k}", v) for k, v in profile.sensors.items()]
+    for group in ("cougher", "purifier"):
+        roles = getattr(profile, group)
+        for name in type(roles).model_fields:
+            entry = getattr(roles, name)
+            if entry is not None:
+                out.append(((group, name), f"{group}.{name}", entry))
+    out += [((r,), r, getattr(profile, r)) for r in ("ac", "microphone")
+            if getattr(profile, r) is not None]
+    return out
+
+
+def _check_nodes(profile: DeviceProfile, source: Source) -> list[Problem]:
+    from ..devices.base import DeviceError
+    from ..devices.registry import kind_of
+
+    problems = []
+    remote = [(path, role, e) for path, role, e in _entries(profile) if e.driver == "node"]
+    if remote and profile.broker is None:
+        problems.append(source.problem(remote[0][0], "a driver: node device needs the "
+                                       "broker its node is on: add broker: mqtt://HOST:PORT "
+                                       "at the top of the profile"))
+    for path, role, entry in remote:
+        mine = "sensor" if role == "sensors.*" else kind_of(role)
+        try:
+            theirs = kind_of(entry.device)
+        except DeviceError:
+            theirs = None
+        if theirs != mine:
+            what = "no role of a node" if theirs is None else f"a {theirs}"
+            problems.append(source.problem((*path, "device"), f"{role} is a {mine}, but "
+                                           f"device {entry.device!r} is {what} (write the role "
+                                           "as the node's profile names it, e.g. "
+                                           "sensors.pm-11 or cougher.fog)"))
+    if profile.broker is not None:
+        from ..remote.wire import BrokerConfig
+
+        try:
+            BrokerConfig.from_url(profile.broker.url, environ={})
+        except DeviceError as exc:
+            problems.append(source.problem(("broker",), str(exc)))
     return problems

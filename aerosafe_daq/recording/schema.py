@@ -23,7 +23,11 @@ _NUM = {"type": "number"}
 _INT = {"type": "integer"}
 PM_SCHEMA = {"type": "object", "title": "aerosafe.PmSample",
              "properties": {**{k: _NUM for k in PM_FIELDS}, "host_ns": _INT, "status": _INT,
-                            "trial": {"type": ["integer", "null"]}},
+                            "trial": {"type": ["integer", "null"]},
+                            "node_ns": _INT, "clock_offset_ns": _INT, "node": {"type": "string"}},
+             "description": "host_ns is on the session clock; a reading of a remote sensor "
+                            "(aerosafe node) also has the node's own stamp (node_ns) and the "
+                            "node-minus-session clock offset used between them.",
              "required": [*PM_FIELDS, "host_ns", "status"]}
 EVENT_SCHEMA = {"type": "object", "title": "aerosafe.Event",
                 "properties": {"source": {"type": "string"}, "kind": {"type": "string"},

@@ -345,6 +345,10 @@ class Recorder:
             _, sensor, s, trial, device_ns = item
             body = {**s.values(), "host_ns": int(s.host_ns), "status": int(s.status),
                     "trial": trial}
+            if device_ns is not None:  # a remote reading: the node's stamp and the offset
+                body |= {"node_ns": int(device_ns),
+                         "clock_offset_ns": int(getattr(s, "offset_ns", 0)),
+                         "node": getattr(s, "node", "")}
             log = self.epoch_ns(s.host_ns)
             self._add("pm", f"/pm/{sensor}", log, device_ns or s.host_ns, _json(body), body)
             if trial is not None:

@@ -1,0 +1,301 @@
+"""``aerosafe node``: the devices of one host, served to engines elsewhere through the broker.
+
+A :class:`NodeServer` opens the devices its profile names (any driver, real or sim), reads its
+sensors once a second on its own clock and publishes every reading, runs the commands engines
+send (relay set/pulse, rover goto/pose/stop/ping, purifier set/status, AC set, sensor clean)
+and answers each, and answers clock probes at once, so an engine can measure the offset
+between the two clocks and the round trip.
+
+Safety does not depend on the network: when the broker has been gone for ``grace_s`` the node
+switches every relay off itself; when an engine that switched a relay on goes offline (its
+will), that relay goes off at once. Each relay's own watchdog (``max_on``) still holds.
+
+Readings are kept for ``replay_s``: an engine that sees a gap in a sensor's sequence numbers
+(a broker restart, a reconnect) asks for the missing ones again, so no reading taken while the
+broker was away is lost.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import threading
+import time
+import uuid
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, is_dataclass
+from typing import Any
+
+from ..clock import RealClock
+from ..devices.base import DeviceError, PmSample
+from ..devices.registry import kind_of
+from ..orchestrator.acquisition import Acquisition
+from . import wire
+
+DEFAULT_GRACE_S = 5.0
+REPLAY_S = 900.0
+"""How many seconds of readings a node keeps to send again."""
+OPS: dict[str, tuple[str, ...]] = {
+    "sensor": ("clean",),
+    "relay": ("set", "pulse"),
+    "rover": ("goto", "pose", "stop", "ping"),
+    "purifier": ("set", "status"),
+    "ac": ("set",),
+}
+"""The commands each kind of device takes over the broker."""
+
+
+def to_wire(value: Any) -> Any:
+    """A device method's answer as JSON (a Pose or PurifierStatus as an object)."""
+    if is_dataclass(value) and not isinstance(value, type):
+        return {k: to_wire(v) for k, v in asdict(value).items()}
+    if isinstance(value, tuple):
+        return list(value)
+    return value
+
+
+class NodeServer:
+    """Serve ``devices`` (role -> opened device) as node ``name`` on the broker of ``config``.
+
+    ``log(line)`` gets what an operator at the node should see (online, offline, safety
+    actions, failures). ``clock`` stamps the readings (the host's monotonic clock).
+    """
+
+    def __init__(self, name: str, devices: dict[str, Any], config: wire.BrokerConfig, *,
+                 grace_s: float = DEFAULT_GRACE_S, clock: Any = None,
+                 silent_limits: dict[str, float] | None = None,
+                 log: Callable[[str], None] = print, replay_s: float = REPLAY_S):
+        self.name = wire.check_name(name)
+        self.devices, self.config, self.grace_s = devices, config, float(grace_s)
+        self.clock = clock or RealClock()
+        self.log = log
+        self.boot = uuid.uuid4().hex[:12]
+        """Changes at each start: an engine tells a restarted node from a reconnected one."""
+        self.kinds = {role: kind_of(role) for role in devices}
+        unserved = [r for r, k in self.kinds.items() if k not in OPS]
+        if unserved:
+            raise DeviceError(f"node {name}: {', '.join(unserved)} cannot be served over the "
+                              "broker (a microphone streams too much: record it on its host)")
+        self._seq = dict.fromkeys(devices, 0)
+        keep = max(1, int(replay_s))
+        self._kept: dict[str, deque[tuple[int, bytes]]] = {
+            role: deque(maxlen=keep) for role, kind in self.kinds.items() if kind == "sensor"}
+        self._lock = threading.Lock()
+        self._connected = threading.Event()
+        self._lost_since: float | None = time.monotonic()
+        self._relays_on: dict[str, str] = {}
+        """Relay role -> the engine that switched it on."""
+        self._pool = ThreadPoolExecutor(max_workers=8, thread_name_prefix=f"node-{name}")
+        self._stop = threading.Event()
+        self._status_topic = wire.node_topic(self.name, "status")
+        self.client = wire.new_client(
+            config, f"aerosafe-node-{self.name}-{self.boot}", will_topic=self._status_topic,
+            will=self._status("offline", reason="lost"))
+        self.client.on_connect = self._on_connect
+        self.client.on_disconnect = self._on_disconnect
+        self.client.on_message = self._on_message
+        self.client.message_callback_add(wire.node_topic(self.name, "cmd"), self._on_command)
+        self.client.message_callback_add(f"{wire.ROOT}/engine/+/status", self._on_engine)
+        sensors = {role.partition(".")[2]: dev for role, dev in devices.items()
+                   if self.kinds[role] == "sensor"}
+        limits = silent_limits or {}
+        self._acq = Acquisition(sensors, self.clock, threaded=True, silent_limits=limits,
+                                on_sample=self._publish_sample, on_error=self._sensor_error)
+        self._refused: str | None = None
+
+    # ---- lifecycle ---------------------------------------------------------------------------
+    def start(self, timeout_s: float = 10.0) -> None:
+        """Connect (waiting up to ``timeout_s`` for the broker), then serve in the background."""
+        try:
+            self.client.connect_async(self.config.host, self.config.port,
+                                      keepalive=self.config.keepalive_s)
+        except (OSError, ValueError) as exc:
+            raise wire.connect_error(self.config, exc) from None
+        self.client.loop_start()
+        if not self._connected.wait(timeout_s) or self._refused:
+            self.client.disconnect()  # else paho goes on retrying a refused login
+            self.client.loop_stop()
+            raise wire.connect_error(self.config, self._refused or
+                                     f"no connection within {timeout_s:g} s")
+        self._acq.start()
+        threading.Thread(target=self._watch, name=f"node-{self.name}-safety",
+                         daemon=True).start()
+
+    def close(self) -> None:
+        """Relays off, the devices left as their drivers leave them, ``offline`` said."""
+        self._stop.set()
+        self._acq.stop()
+        self._relays_off("the node is stopping")
+        with contextlib.suppress(Exception):
+            info = self.client.publish(self._status_topic,
+                                       wire.encode(self._status("offline", reason="stopped")),
+                                       qos=wire.QOS, retain=True)
+            if self._connected.is_set():
+                info.wait_for_publish(timeout=2.0)
+        self.client.disconnect()
+        self.client.loop_stop()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def __enter__(self) -> NodeServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- the connection ----------------------------------------------------------------------
+    def _status(self, state: str, reason: str = "") -> dict[str, Any]:
+        return {"schema": wire.SCHEMA, "node": self.name, "state": state, "reason": reason,
+                "boot": self.boot, "host": socket.gethostname(), "pid": os.getpid(),
+                "devices": {role: {"kind": kind, **self.devices[role].describe().to_dict()}
+                            for role, kind in self.kinds.items()}}
+
+    def _on_connect(self, client, userdata, flags, reason_code, properties) -> None:
+        if reason_code.is_failure:
+            self._refused = str(reason_code)
+            self._connected.set()
+            return
+        wire.no_delay(client)
+        client.subscribe([(wire.node_topic(self.name, "cmd"), wire.QOS),
+                          (f"{wire.ROOT}/engine/+/status", wire.QOS)])
+        client.publish(self._status_topic, wire.encode(self._status("online")), qos=wire.QOS,
+                       retain=True)
+        with self._lock:
+            lost, self._lost_since = self._lost_since, None
+        if self._connected.is_set():
+            self.log(f"node {self.name}: broker {self.config.url} back after "
+                     f"{time.monotonic() - lost:.1f} s" if lost else f"node {self.name}: back")
+        self._connected.set()
+
+    def _on_disconnect(self, client, userdata, flags, reason_code, properties) -> None:
+        with self._lock:
+            if self._lost_since is None:
+                self._lost_since = time.monotonic()
+        if not self._stop.is_set():
+            self.log(f"node {self.name}: lost the broker {self.config.url} ({reason_code}); "
+                     f"relays go off after {self.grace_s:g} s without it")
+
+    def _watch(self) -> None:
+        """The safety rule: no broker for ``grace_s``, every relay off."""
+        while not self._stop.wait(0.1):
+            with self._lock:
+                lost = self._lost_since
+            if lost is not None and time.monotonic() - lost >= self.grace_s and self._relays_on:
+                self._relays_off(f"no broker for {self.grace_s:g} s")
+
+    def _relays_off(self, why: str, only_of: str | None = None) -> None:
+        for role, kind in self.kinds.items():
+            if kind != "relay":
+                continue
+            with self._lock:
+                owner = self._relays_on.get(role)
+                if only_of is not None and owner != only_of:
+                    continue
+                was_on = self._relays_on.pop(role, None) is not None
+            try:
+                self.devices[role].set(False)
+            except DeviceError as exc:
+                self.log(f"node {self.name}: {role} could not be switched off: {exc}")
+                continue
+            if was_on:
+                self.log(f"node {self.name}: {role} off ({why})")
+                self._event("relay off", role, why)
+
+    def _event(self, kind: str, role: str, message: str) -> None:
+        with contextlib.suppress(Exception):
+            self.client.publish(wire.node_topic(self.name, "event"), wire.encode(
+                {"kind": kind, "role": role, "message": message,
+                 "node_ns": self.clock.monotonic_ns(), "boot": self.boot}), qos=wire.QOS)
+
+    # ---- readings ----------------------------------------------------------------------------
+    def _publish_sample(self, sensor: str, sample: PmSample) -> None:
+        role = f"sensors.{sensor}"
+        with self._lock:
+            self._seq[role] += 1
+            seq = self._seq[role]
+            payload = wire.encode({"seq": seq, "boot": self.boot, "node_ns": sample.host_ns,
+                                   "status": sample.status, "values": sample.values()})
+            self._kept[role].append((seq, payload))
+        if self.client.is_connected():  # else it is sent again on request (replay)
+            self.client.publish(wire.node_topic(self.name, "pm", role), payload, qos=wire.QOS)
+
+    def _sensor_error(self, sensor: str, message: str | None) -> None:
+        role = f"sensors.{sensor}"
+        if message:
+            self.log(f"node {self.name}: {role}: {message}")
+        self._event("error" if message else "back", role, message or "")
+
+    def _replay(self, role: str, after: int, before: int) -> int:
+        with self._lock:
+            kept = [p for s, p in self._kept.get(role, ()) if after < s < before]
+        for payload in kept:
+            self.client.publish(wire.node_topic(self.name, "pm", role), payload, qos=wire.QOS)
+        return len(kept)
+
+    # ---- commands ----------------------------------------------------------------------------
+    def _on_message(self, client, userdata, message) -> None:
+        """Anything else on a subscribed topic: ignored."""
+
+    def _on_engine(self, client, userdata, message) -> None:
+        body = wire.decode(message.payload) or {}
+        if body.get("state") == "offline":
+            engine = message.topic.split("/")[2]
+            self._relays_off(f"engine {engine} went offline", only_of=engine)
+
+    def _on_command(self, client, userdata, message) -> None:
+        received_ns = self.clock.monotonic_ns()
+        body = wire.decode(message.payload)
+        if body is None or not isinstance(body.get("id"), str) \
+                or not isinstance(body.get("from"), str):
+            self.log(f"node {self.name}: a command that is not a JSON object with id and from "
+                     f"({message.payload[:60]!r}); ignored")
+            return
+        reply = wire.node_topic(self.name, "reply", body["from"])
+        op = body.get("op")
+        if op == "clock":  # answered here, on the network thread: the probe measures the wire
+            client.publish(reply, wire.encode({"id": body["id"], "ok": True,
+                                               "result": {"node_ns": received_ns}}),
+                           qos=wire.QOS)
+            return
+        if op == "replay":
+            args = body.get("args") or {}
+            n = self._replay(str(args.get("role")), int(args.get("after", 0)),
+                             int(args.get("before", 1 << 62)))
+            client.publish(reply, wire.encode({"id": body["id"], "ok": True, "result": n}),
+                           qos=wire.QOS)
+            return
+        self._pool.submit(self._run, body, reply, received_ns)
+
+    def _run(self, body: dict[str, Any], reply: str, received_ns: int) -> None:
+        answer: dict[str, Any] = {"id": body["id"], "received_ns": received_ns}
+        try:
+            answer |= {"ok": True, "result": to_wire(self._execute(body))}
+        except Exception as exc:  # every failure goes back to the engine, named
+            answer |= {"ok": False, "error": wire.error_payload(exc)}
+        answer["done_ns"] = self.clock.monotonic_ns()
+        self.client.publish(reply, wire.encode(answer), qos=wire.QOS)
+
+    def _execute(self, body: dict[str, Any]) -> Any:
+        role, op, args = body.get("role"), body.get("op"), body.get("args") or {}
+        if role not in self.devices:
+            raise DeviceError(f"node {self.name} has no device {role!r} (it has: "
+                              f"{', '.join(self.devices)})")
+        kind = self.kinds[role]
+        if op not in OPS[kind] or not isinstance(args, dict):
+            raise DeviceError(f"{role} ({kind}) takes {', '.join(OPS[kind])}, not {op!r}",
+                              role=role)
+        device = self.devices[role]
+        if kind == "rover" and op == "goto":
+            args = {**args, "cell": tuple(args["cell"])}
+        result = getattr(device, op)(**args)
+        if kind == "relay":
+            with self._lock:
+                if op == "set" and args.get("on"):
+                    self._relays_on[role] = body["from"]
+                else:
+                    self._relays_on.pop(role, None)
+        return result
+

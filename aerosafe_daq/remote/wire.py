@@ -1,0 +1,177 @@
+"""What crosses the broker: topic names, message layouts, and the paho client both ends use.
+
+Every message is one JSON object (UTF-8), ``docs/multi-host.md`` lists them. All of them go at
+QoS 1 (at least once): a receiver drops what it has seen (readings by ``(boot, seq)``,
+answers by command id). Only a node's status is retained, so an engine that subscribes late
+still learns who is online; the broker publishes the node's will (``offline``, reason ``lost``)
+when the node's connection dies without a goodbye.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import socket
+import ssl
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+from urllib.parse import urlsplit
+
+from ..devices.base import DeviceError, DeviceNotConnectedError
+
+ROOT = "aerosafe"
+QOS = 1
+SCHEMA = 1
+"""Version of the message layouts; a node and an engine of another version refuse each other."""
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+DEFAULT_PORT, DEFAULT_TLS_PORT = 1883, 8883
+DEFAULT_KEEPALIVE_S = 2
+"""MQTT keepalive: the broker declares a silent client gone after 1.5 times this."""
+USERNAME_ENV, PASSWORD_ENV = "AEROSAFE_MQTT_USERNAME", "AEROSAFE_MQTT_PASSWORD"
+
+
+# ---- topics ---------------------------------------------------------------------------------
+def node_topic(node: str, *parts: str) -> str:
+    """``aerosafe/node/NAME/...``: ``status``, ``pm/ROLE``, ``cmd``, ``reply/ENGINE``, ``event``."""
+    return "/".join((ROOT, "node", node, *parts))
+
+
+def engine_topic(engine: str) -> str:
+    """``aerosafe/engine/ID/status``: an engine's presence (its will says ``offline``)."""
+    return f"{ROOT}/engine/{engine}/status"
+
+
+def split_node_topic(topic: str) -> tuple[str, list[str]] | None:
+    """``aerosafe/node/NAME/a/b`` -> ``("NAME", ["a", "b"])``; None for another topic."""
+    parts = topic.split("/")
+    if len(parts) < 4 or parts[0] != ROOT or parts[1] != "node":
+        return None
+    return parts[2], parts[3:]
+
+
+def check_name(name: str, what: str = "node name") -> str:
+    if not NAME_RE.match(name or ""):
+        raise DeviceError(f"{what} {name!r}: use letters, digits, '.', '_' or '-' "
+                          "(at most 64, no '/', '+' or '#')")
+    return name
+
+
+# ---- messages -------------------------------------------------------------------------------
+def encode(message: Mapping[str, Any]) -> bytes:
+    return json.dumps(message, separators=(",", ":")).encode()
+
+
+def decode(payload: bytes) -> dict[str, Any] | None:
+    """The JSON object of a payload, or None for anything else (garbage is counted, not fatal)."""
+    try:
+        message = json.loads(payload)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return message if isinstance(message, dict) else None
+
+
+def error_payload(exc: BaseException) -> dict[str, Any]:
+    """How a node reports a failed command: the exception's class name and its message."""
+    return {"type": type(exc).__name__, "message": str(exc),
+            "code": getattr(exc, "code", None), "meaning": getattr(exc, "meaning", "")}
+
+
+# ---- the broker -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BrokerConfig:
+    """Where the broker is and how to log in. Credentials come from the environment."""
+
+    host: str
+    port: int
+    tls: bool = False
+    username: str | None = None
+    password: str | None = None
+    ca_certs: str | None = None
+    certfile: str | None = None
+    keyfile: str | None = None
+    tls_insecure: bool = False
+    """Accept a certificate whose name does not match (a test rig only)."""
+    keepalive_s: int = DEFAULT_KEEPALIVE_S
+
+    @property
+    def url(self) -> str:
+        return f"{'mqtts' if self.tls else 'mqtt'}://{self.host}:{self.port}"
+
+    @classmethod
+    def from_url(cls, url: str, *, environ: Mapping[str, str] | None = None,
+                 username_env: str = USERNAME_ENV, password_env: str = PASSWORD_ENV,
+                 ca_certs: str | None = None, certfile: str | None = None,
+                 keyfile: str | None = None, tls_insecure: bool = False,
+                 keepalive_s: int = DEFAULT_KEEPALIVE_S) -> BrokerConfig:
+        """``mqtt://HOST[:PORT]`` or ``mqtts://HOST[:PORT]``; a user name in the URL is not
+        accepted (it would end up in session files): it comes from ``username_env``."""
+        parts = urlsplit(url)
+        if parts.scheme not in ("mqtt", "mqtts") or not parts.hostname:
+            raise DeviceError(f"broker {url!r}: write mqtt://HOST:PORT (or mqtts:// for TLS)")
+        if parts.username or parts.password:
+            raise DeviceError(f"broker {url!r}: credentials never go in the URL; set "
+                              f"{username_env} and {password_env}")
+        if parts.path not in ("", "/"):
+            raise DeviceError(f"broker {url!r}: no path after HOST:PORT")
+        try:
+            port = parts.port
+        except ValueError:
+            raise DeviceError(f"broker {url!r}: the port is not a number from 1 to 65535"
+                              ) from None
+        tls = parts.scheme == "mqtts" or bool(ca_certs or certfile)
+        env = os.environ if environ is None else environ
+        username, password = env.get(username_env) or None, env.get(password_env) or None
+        if password and not username:
+            raise DeviceError(f"broker {url!r}: {password_env} is set but {username_env} is not")
+        return cls(parts.hostname, port or (DEFAULT_TLS_PORT if tls else DEFAULT_PORT), tls,
+                   username, password, ca_certs, certfile, keyfile, tls_insecure,
+                   max(1, int(keepalive_s)))
+
+
+_CONNACK_HINTS = {
+    "Bad user name or password": "check {user} and {password} in the environment",
+    "Not authorized": "check the user name and password in {user} and {password} (and the "
+                      "broker's password file)",
+}
+
+
+def new_client(config: BrokerConfig, client_id: str, *, will_topic: str | None = None,
+               will: Mapping[str, Any] | None = None, retain_will: bool = True) -> Any:
+    """A paho client for ``config`` (not yet connected), with its will and TLS set."""
+    try:
+        import paho.mqtt.client as mqtt
+    except ImportError:
+        raise DeviceError("remote devices need paho-mqtt: pip install 'paho-mqtt>=2.1'"
+                          ) from None
+    client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=client_id,
+                         protocol=mqtt.MQTTv311, clean_session=True)
+    if config.username:
+        client.username_pw_set(config.username, config.password)
+    if config.tls:
+        client.tls_set(ca_certs=config.ca_certs, certfile=config.certfile,
+                       keyfile=config.keyfile, cert_reqs=ssl.CERT_REQUIRED)
+        if config.tls_insecure:
+            client.tls_insecure_set(True)
+    if will_topic is not None:
+        client.will_set(will_topic, encode(will or {}), qos=QOS, retain=retain_will)
+    client.reconnect_delay_set(min_delay=0.2, max_delay=1)  # type: ignore[arg-type]
+    return client
+
+
+def no_delay(client: Any) -> None:
+    """Small messages go out at once (Nagle's algorithm would hold a command up to 40 ms
+    behind an unacknowledged one); called on each (re)connect, when the socket is new."""
+    sock = client.socket()
+    with contextlib.suppress(OSError, AttributeError):
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
+def connect_error(config: BrokerConfig, reason: Any) -> DeviceNotConnectedError:
+    """The one-line error of a refused or failed connection to the broker."""
+    text = str(reason)
+    hint = _CONNACK_HINTS.get(text, "is the broker running there, and reachable from here?")
+    hint = hint.format(user=USERNAME_ENV, password=PASSWORD_ENV)
+    return DeviceNotConnectedError(f"MQTT broker {config.url}: {text}; {hint}")
