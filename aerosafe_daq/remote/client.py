@@ -322,6 +322,8 @@ class NodeLink:
         node = self.node(name)
         if node.state == "online":
             return None
+        if not self.client.is_connected():
+            return f"broker {self.config.url} unreachable (node {name})"
         return f"node {name} {node.state}" + (f" ({node.reason})" if node.reason else "")
 
     def send(self, name: str, role: str, op: str, args: dict[str, Any] | None = None, *,
