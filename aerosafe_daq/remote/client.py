@@ -244,8 +244,11 @@ class NodeLink:
             node = self.nodes.get(name)
             if stream is None or node is None or node.offset_ns is None:
                 return  # nobody reads it, or the node's clock is not measured yet
-            if boot != stream.boot:
-                stream.boot, stream.last, stream.missing = boot, seq - 1, set()
+            if boot != stream.boot:  # a restarted node: every reading of its new boot
+                # (those sent while its clock was measured again are replayed); the first
+                # node process seen: from now on, not its history
+                stream.last = 0 if stream.boot else seq - 1
+                stream.boot, stream.missing = boot, set()
             if seq <= stream.last and seq not in stream.missing:
                 return  # seen already (at-least-once delivery, or a replay)
             gap = (stream.last, seq) if seq > stream.last + 1 else None

@@ -118,6 +118,8 @@ class BrokerConfig:
             raise DeviceError(f"broker {url!r}: no path after HOST:PORT")
         try:
             port = parts.port
+            if port == 0:
+                raise ValueError("port 0")
         except ValueError:
             raise DeviceError(f"broker {url!r}: the port is not a number from 1 to 65535"
                               ) from None
@@ -126,7 +128,8 @@ class BrokerConfig:
         username, password = env.get(username_env) or None, env.get(password_env) or None
         if password and not username:
             raise DeviceError(f"broker {url!r}: {password_env} is set but {username_env} is not")
-        return cls(parts.hostname, port or (DEFAULT_TLS_PORT if tls else DEFAULT_PORT), tls,
+        return cls(parts.hostname,
+                   port if port is not None else (DEFAULT_TLS_PORT if tls else DEFAULT_PORT), tls,
                    username, password, ca_certs, certfile, keyfile, tls_insecure,
                    max(1, int(keepalive_s)))
 
