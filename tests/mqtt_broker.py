@@ -29,6 +29,10 @@ the Debian package mosquitto is not installed (CI installs it).
 
 When the tests run as root, the config says ``user root``: mosquitto would otherwise drop to
 the ``mosquitto`` user, which cannot read pytest's private tmp folders.
+
+Around the broker, what the multi-host test and ``benchmarks/bench_remote.py`` share:
+:class:`NodeProcess` (``aerosafe node`` as a child process, back once it is online) and
+:func:`write_yaml` (a profile or testbed written from a dict).
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ import shutil
 import signal
 import socket
 import subprocess
+import sys
+import threading
 import time
 from pathlib import Path
 
@@ -259,3 +265,78 @@ def hash_password(password: str, *, iterations: int = 101) -> str:
     digest = hashlib.pbkdf2_hmac("sha512", password.encode(), salt, iterations)
     return (f"$7${iterations}${base64.b64encode(salt).decode()}"
             f"${base64.b64encode(digest).decode()}")
+
+
+# ---- around the broker -------------------------------------------------------------------------
+REPO = Path(__file__).resolve().parents[1]
+
+
+def write_yaml(path: Path, data: dict) -> Path:
+    """``data`` as a YAML file at ``path`` (a device profile, a testbed); the path."""
+    from ruamel.yaml import YAML
+
+    writer = YAML(typ="safe", pure=True)
+    writer.default_flow_style = False
+    with Path(path).open("w") as out:
+        writer.dump(data, out)
+    return Path(path)
+
+
+class NodeProcess:
+    """``aerosafe node --profile PROFILE --broker URL --name NAME [ARGS]`` as a child process.
+
+    :meth:`start` returns once the node printed that it is online (else it raises with what
+    the node printed); :meth:`stop` is SIGTERM (relays off, ``offline`` said), :meth:`kill`
+    SIGKILL (the broker publishes its will). ``lines`` is everything it printed."""
+
+    def __init__(self, name: str, profile: Path, broker_url: str, *args: str):
+        self.name = name
+        self.command = [sys.executable, "-m", "aerosafe_daq", "node", "--profile",
+                        str(profile), "--broker", broker_url, "--name", name, *args]
+        self.proc: subprocess.Popen | None = None
+        self.lines: list[str] = []
+
+    def start(self, timeout_s: float = 60.0) -> NodeProcess:
+        self.proc = subprocess.Popen(self.command, cwd=REPO, stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True)
+        online = threading.Event()
+        threading.Thread(target=self._read, args=(self.proc, online), daemon=True).start()
+        if not online.wait(timeout_s):
+            self.kill()
+            raise RuntimeError(f"aerosafe node {self.name} not online:\n" + "".join(self.lines))
+        return self
+
+    def _read(self, proc: subprocess.Popen, online: threading.Event) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            self.lines.append(line)
+            if "online at" in line:
+                online.set()
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None else None
+
+    def said(self, text: str) -> bool:
+        return any(text in line for line in self.lines)
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.terminate()
+        try:
+            self.proc.wait(15)
+        except subprocess.TimeoutExpired:
+            self.kill()
+
+    def __enter__(self) -> NodeProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

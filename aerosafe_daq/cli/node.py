@@ -65,7 +65,8 @@ def node(
             ca_certs=ca_certs or (settings.ca_certs if settings else None),
             certfile=certfile or (settings.certfile if settings else None),
             keyfile=keyfile or (settings.keyfile if settings else None),
-            tls_insecure=tls_insecure or bool(settings and settings.tls_insecure))
+            tls_insecure=tls_insecure or bool(settings and settings.tls_insecure),
+            keepalive_s=max(1, round(float(settings.keepalive))) if settings else 2)
         roles = profile_roles(prof, [s.id for s in bed.sensors] if bed else None)
         if any(role == "sensors.*" for role, _ in roles):
             raise ArgumentError(f"{profile}: sensors \"*\" needs --testbed to say which "

@@ -324,7 +324,13 @@ def _check_nodes(profile: DeviceProfile, source: Source) -> list[Problem]:
                                        "broker its node is on: add broker: mqtt://HOST:PORT "
                                        "at the top of the profile"))
     for path, role, entry in remote:
-        mine = "sensor" if role == "sensors.*" else kind_of(role)
+        if role == "sensors.*":
+            problems.append(source.problem(path, 'sensors "*" cannot be one node device (every '
+                                           "sensor would share its readings): name each "
+                                           "remote sensor, e.g. pm-11: {driver: node, node: "
+                                           "NAME, device: sensors.pm-11}", key=True))
+            continue
+        mine = kind_of(role)
         try:
             theirs = kind_of(entry.device)
         except DeviceError:

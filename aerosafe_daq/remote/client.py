@@ -363,7 +363,9 @@ class NodeLink:
         if not answer.get("ok"):
             error = answer.get("error") or {}
             cls = ERRORS.get(str(error.get("type")), DeviceError)
-            raise cls(f"on node {name}: {error.get('message', 'failed')}", role=role)
+            text = str(error.get("message", "failed"))
+            text = text.removeprefix(f"{role}: ")  # the role is named again by ``role=``
+            raise cls(f"{text} (on node {name})", role=role)
         return answer.get("result")
 
     def probe(self, name: str, n: int = PROBES) -> tuple[int, int]:
@@ -378,8 +380,8 @@ class NodeLink:
         with self._lock:
             node = self.nodes[name]
             node.offset_ns, node.rtt_ns, node.probed_at = best[0], best[1], time.monotonic()
-        self._tell(f"nodes.{name}", "clock", {"offset_ns": best[0], "rtt_ns": best[1],
-                                              "boot": node.boot})
+        self._tell(f"nodes.{name}", "clock", {"broker": self.config.url, "boot": node.boot,
+                                              "clock_offset_ns": best[0], "rtt_ns": best[1]})
         return best
 
     def _probe_quietly(self, name: str) -> None:

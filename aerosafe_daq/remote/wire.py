@@ -25,7 +25,8 @@ from ..devices.base import DeviceError, DeviceNotConnectedError
 ROOT = "aerosafe"
 QOS = 1
 SCHEMA = 1
-"""Version of the message layouts; a node and an engine of another version refuse each other."""
+"""Version of the message layouts, in a node's status: an engine treats a node of another
+version as offline (saying so), so nothing is sent to it."""
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 DEFAULT_PORT, DEFAULT_TLS_PORT = 1883, 8883
 DEFAULT_KEEPALIVE_S = 2

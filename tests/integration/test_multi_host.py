@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -25,7 +24,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ruamel.yaml import YAML
 
 pytest.importorskip("sensirion_uart_sps30")
 
@@ -40,64 +38,12 @@ from tests.emulated_lab import (  # noqa: E402
     sample_spacing_s,
     write_protocol,
 )
+from tests.mqtt_broker import NodeProcess, write_yaml  # noqa: E402
 
 SENSORS = ["pm-01", "pm-11", "pm-21"]
 GRACE_S = 2.0
 EDGE_LIMIT_MS = 50.0
 """Scheduled relay edge to the frame at the board, through the broker and the node."""
-
-
-class Node:
-    """``aerosafe node`` as a child process; :meth:`start` returns once it is online."""
-
-    def __init__(self, name: str, profile: Path, broker_url: str, folder: Path):
-        self.name, self.profile, self.url = name, profile, broker_url
-        self.log = folder / f"{name}.log"
-        self.proc: subprocess.Popen | None = None
-        self.lines: list[str] = []
-
-    def start(self, timeout_s: float = 30.0) -> Node:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "aerosafe_daq", "node", "--profile", str(self.profile),
-             "--broker", self.url, "--name", self.name, "--testbed", str(TESTBED),
-             "--grace", str(GRACE_S)], cwd=REPO, stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        online = threading.Event()
-        threading.Thread(target=self._read, args=(self.proc, online), daemon=True).start()
-        if not online.wait(timeout_s):
-            self.kill()
-            raise AssertionError(f"node {self.name} not online:\n" + "".join(self.lines))
-        return self
-
-    def _read(self, proc: subprocess.Popen, online: threading.Event) -> None:
-        for line in proc.stdout:
-            self.lines.append(line)
-            if "online at" in line:
-                online.set()
-
-    def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGKILL)
-            self.proc.wait(10)
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.kill()
-
-    def said(self, text: str) -> bool:
-        return any(text in line for line in self.lines)
-
-
-def _yaml(path: Path, data: dict) -> Path:
-    writer = YAML(typ="safe", pure=True)
-    writer.default_flow_style = False
-    with path.open("w") as out:
-        writer.dump(data, out)
-    return path
 
 
 @pytest.fixture
@@ -106,23 +52,24 @@ def lab_hosts(tmp_path, broker):
     with EmulatedLab(tmp_path / "lab", sensors=SENSORS, silent_limit="10 s") as lab:
         sensors = {s: {"driver": "sps30-uart", "port": lab.sensors[s].port} for s in SENSORS}
         relay = {"driver": "relay-lcus", "port": lab.board.port}
-        pi_sensors = _yaml(tmp_path / "pi-sensors.yaml", {"name": "pi-sensors",
+        pi_sensors = write_yaml(tmp_path / "pi-sensors.yaml", {"name": "pi-sensors",
                                                           "sensors": sensors})
-        pi_cougher = _yaml(tmp_path / "pi-cougher.yaml", {
+        pi_cougher = write_yaml(tmp_path / "pi-cougher.yaml", {
             "name": "pi-cougher",
             "cougher": {"rover": {"driver": "sim", "speed": "10 m/s"},
                         "fog": {**relay, "channel": FOG_CHANNEL},
                         "compressor": {**relay, "channel": VALVE_CHANNEL}}})
         remote = {"driver": "node", "timeout": "3 s"}
-        engine = _yaml(tmp_path / "engine.yaml", {
+        engine = write_yaml(tmp_path / "engine.yaml", {
             "name": "two-nodes", "broker": broker.url,
             "sensors": {**{s: {**remote, "node": "pi-sensors", "device": f"sensors.{s}"}
                            for s in SENSORS}, "*": {"driver": "sim"}},
             "cougher": {role: {**remote, "node": "pi-cougher", "device": f"cougher.{role}"}
                         for role in ("rover", "fog", "compressor")},
             "ac": {"driver": "sim"}})
-        nodes = {"pi-sensors": Node("pi-sensors", pi_sensors, broker.url, tmp_path),
-                 "pi-cougher": Node("pi-cougher", pi_cougher, broker.url, tmp_path)}
+        args = ("--testbed", str(TESTBED), "--grace", str(GRACE_S))
+        nodes = {"pi-sensors": NodeProcess("pi-sensors", pi_sensors, broker.url, *args),
+                 "pi-cougher": NodeProcess("pi-cougher", pi_cougher, broker.url, *args)}
         try:
             for node in nodes.values():
                 node.start()

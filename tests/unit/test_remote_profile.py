@@ -47,10 +47,10 @@ def test_a_node_device_that_is_no_role_at_all_is_refused(lab):
     assert_problem(problems, path, line_of(path, "fog:"), "is no role of a node")
 
 
-def test_the_sensors_wildcard_can_be_served_by_a_node(lab):
+def test_the_sensors_wildcard_cannot_be_one_node_device(lab):
     path = profile(lab, '''sensors:\n  "*": {driver: node, node: bench, device: sensors.pm-11}\n''')
-    entry = load_profile(path, TESTBED).entry("sensors.pm-22")
-    assert (entry.driver, entry.node, entry.device) == ("node", "bench", "sensors.pm-11")
+    problems = problems_of(load_profile, path, TESTBED)
+    assert_problem(problems, path, line_of(path, '"*"'), "name each remote sensor")
 
 
 @pytest.mark.parametrize("key", ["password", "username"])
