@@ -167,8 +167,8 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool,
             recorder = stack.enter_context(Recorder(session, meta=meta, clock=clock,
                                                     resume=resume))
             for link in remote:  # nodes going offline and back, clock probes: events
-                link.listeners.append(lambda source, kind, value, r=recorder:
-                                      r.event(source, kind, value))
+                link.listeners.append(lambda source, kind, value, host_ns, r=recorder:
+                                      r.event(source, kind, value, host_ns=host_ns))
             for name, info in meta.get("nodes", {}).items():
                 recorder.event(f"nodes.{name}", "clock", info)
             if live is not None:

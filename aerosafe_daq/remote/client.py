@@ -108,8 +108,11 @@ class NodeLink:
         self.config = config
         self.engine_id = engine_id or f"engine-{uuid.uuid4().hex[:12]}"
         self.nodes: dict[str, NodeState] = {}
-        self.listeners: list[Callable[[str, str, Any], None]] = []
-        """``(source, kind, value)`` of what happens to nodes: online, offline, clock, event."""
+        self.listeners: list[Callable[[str, str, Any, int | None], None]] = []
+        """``(source, kind, value, host_ns)`` of what happens to nodes: online, offline,
+        clock, their events; ``host_ns`` on our clock when the node stamped it, else None."""
+        self.relays_off: dict[tuple[str, str], int] = {}
+        """(node, relay role) -> our monotonic ns when the node said it switched it off."""
         self.garbage = 0
         """Messages that were not JSON objects (counted, dropped)."""
         self.closed = False
@@ -190,10 +193,10 @@ class NodeLink:
                     node.state, node.reason = "unknown", "the broker connection is down"
         self._tell("broker", "lost", f"{self.config.url} ({reason_code})")
 
-    def _tell(self, source: str, kind: str, value: Any) -> None:
+    def _tell(self, source: str, kind: str, value: Any, host_ns: int | None = None) -> None:
         for listener in list(self.listeners):
             with contextlib.suppress(Exception):
-                listener(source, kind, value)
+                listener(source, kind, value, host_ns)
 
     # ---- messages ------------------------------------------------------------------------------
     def _on_message(self, client, userdata, message) -> None:
@@ -212,10 +215,23 @@ class NodeLink:
             elif rest[0] == "reply":
                 self._answer(body, arrived_ns)
             elif rest == ["event"]:
-                self._tell(f"nodes.{name}", str(body.get("kind", "event")),
-                           {k: body.get(k) for k in ("role", "message")})
+                self._event(name, body, arrived_ns)
         except (KeyError, TypeError, ValueError):
             self.garbage += 1
+
+    def _event(self, name: str, body: dict[str, Any], arrived_ns: int) -> None:
+        """A node's event, stamped on our clock when the node's clock is known (an event of
+        a broker outage arrives late, but keeps its time)."""
+        kind, role = str(body.get("kind", "event")), str(body.get("role", ""))
+        with self._lock:
+            node = self.nodes.get(name)
+            same = node is not None and node.offset_ns is not None \
+                and body.get("boot") == node.boot and isinstance(body.get("node_ns"), int)
+            host_ns = int(body["node_ns"]) - node.offset_ns if same else None
+            if kind == "relay off":
+                self.relays_off[(name, role)] = host_ns if host_ns is not None else arrived_ns
+        self._tell(f"nodes.{name}", kind, {"role": role, "message": body.get("message")},
+                   host_ns)
 
     def _status(self, name: str, body: dict[str, Any]) -> None:
         with self._lock:
@@ -481,22 +497,31 @@ class NodeSensor(NodeDevice):
 class NodeRelay(NodeDevice):
     def __init__(self, role: str, settings: Any, context: Any):
         super().__init__(role, settings, context)
-        self._state = False
+        self._state, self._set_ns, self._boot = False, 0, ""
 
     @property
     def state(self) -> bool:
-        return self._state
+        """What we last set, unless the node switched it off since by itself (its safety
+        rule) or is another process now (a restarted node starts with its relays off)."""
+        if not self._state or self.link is None:
+            return False
+        off_ns = self.link.relays_off.get((self.node_name, self.remote), 0)
+        return off_ns <= self._set_ns and self.link.node(self.node_name).boot == self._boot
 
     def set(self, on: bool) -> None:
         self._send("set", on=bool(on))
-        self._state = bool(on)
+        self._mark(bool(on))
 
     def pulse(self, seconds: float) -> None:
-        self._state = True
+        self._mark(True)
         try:
             self._send("pulse", wait_s=self.timeout_s + float(seconds), seconds=float(seconds))
         finally:
             self._state = False
+
+    def _mark(self, on: bool) -> None:
+        self._state, self._set_ns = on, time.monotonic_ns()
+        self._boot = self.link.node(self.node_name).boot if self.link else ""
 
     def close(self) -> None:
         if self.connected and self.health() is None:

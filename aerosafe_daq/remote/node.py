@@ -105,6 +105,8 @@ class NodeServer:
         self._acq = Acquisition(sensors, self.clock, threaded=True, silent_limits=limits,
                                 on_sample=self._publish_sample, on_error=self._sensor_error)
         self._refused: str | None = None
+        self._serving = False
+        """Set once the name is checked: from then on each (re)connect says ``online``."""
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def start(self, timeout_s: float = 10.0) -> None:
@@ -120,6 +122,14 @@ class NodeServer:
             self.client.loop_stop()
             raise wire.connect_error(self.config, self._refused or
                                      f"no connection within {timeout_s:g} s")
+        other = self._namesake()
+        if other is not None:
+            self.client.disconnect()
+            self.client.loop_stop()
+            raise DeviceError(f"node {self.name}: another node of that name is online on "
+                              f"{self.config.url} ({other}); give this one another --name")
+        self._serving = True
+        self._serve(self.client)
         self._acq.start()
         threading.Thread(target=self._watch, name=f"node-{self.name}-safety",
                          daemon=True).start()
@@ -159,16 +169,53 @@ class NodeServer:
             self._connected.set()
             return
         wire.no_delay(client)
-        client.subscribe([(wire.node_topic(self.name, "cmd"), wire.QOS),
-                          (f"{wire.ROOT}/engine/+/status", wire.QOS)])
-        client.publish(self._status_topic, wire.encode(self._status("online")), qos=wire.QOS,
-                       retain=True)
+        if self._serving:  # a reconnect; the first connect serves once the name is checked
+            self._serve(client)
         with self._lock:
             lost, self._lost_since = self._lost_since, None
         if self._connected.is_set():
             self.log(f"node {self.name}: broker {self.config.url} back after "
                      f"{time.monotonic() - lost:.1f} s" if lost else f"node {self.name}: back")
         self._connected.set()
+
+    def _serve(self, client) -> None:
+        client.subscribe([(wire.node_topic(self.name, "cmd"), wire.QOS),
+                          (f"{wire.ROOT}/engine/+/status", wire.QOS)])
+        client.publish(self._status_topic, wire.encode(self._status("online")), qos=wire.QOS,
+                       retain=True)
+
+    def _namesake(self, wait_s: float = 0.5) -> str | None:
+        """Another live node of this name on the broker ("host H, pid P"), or None. A retained
+        ``online`` of another boot may be stale (a broker that kept it while the node died):
+        that node must answer a clock probe to count."""
+        seen: dict[str, Any] = {}
+        got, answered = threading.Event(), threading.Event()
+        me = f"node-{self.boot}"
+
+        def status(client, userdata, message) -> None:
+            seen.update(wire.decode(message.payload) or {})
+            got.set()
+
+        def reply(client, userdata, message) -> None:
+            answered.set()
+
+        reply_topic = wire.node_topic(self.name, "reply", me)
+        self.client.message_callback_add(self._status_topic, status)
+        self.client.message_callback_add(reply_topic, reply)
+        try:
+            self.client.subscribe([(self._status_topic, wire.QOS), (reply_topic, wire.QOS)])
+            got.wait(wait_s)  # a retained status comes at once, if there is one
+            if seen.get("state") != "online" or seen.get("boot") == self.boot:
+                return None
+            self.client.publish(wire.node_topic(self.name, "cmd"), wire.encode(
+                {"id": "namesake", "from": me, "op": "clock"}), qos=wire.QOS)
+            if not answered.wait(2.0):
+                return None
+            return f"host {seen.get('host', '?')}, pid {seen.get('pid', '?')}"
+        finally:
+            self.client.unsubscribe([self._status_topic, reply_topic])
+            self.client.message_callback_remove(self._status_topic)
+            self.client.message_callback_remove(reply_topic)
 
     def _on_disconnect(self, client, userdata, flags, reason_code, properties) -> None:
         with self._lock:

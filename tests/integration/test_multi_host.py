@@ -111,7 +111,8 @@ def test_a_run_through_two_nodes_samples_each_remote_sensor_at_1_hz_and_switches
     spacing = sample_spacing_s(session, SENSORS)
     for sensor in SENSORS:
         gaps = spacing[sensor]
-        assert len(gaps) >= 12, f"{sensor}: {len(gaps) + 1} samples in a 14 s trial"
+        # baseline 3 s, fog 1 s, record 8 s: 12 s of trial, a reading every second
+        assert len(gaps) >= 10, f"{sensor}: {len(gaps) + 1} samples in a 12 s trial"
         assert np.all(np.abs(gaps - 1.0) < 0.1), f"{sensor}: spacing {gaps}"
 
     edges, stray = relay_edges(session, lab.relay_log())

@@ -487,8 +487,18 @@ def test_relays_go_off_on_the_node_when_the_broker_is_gone_for_the_grace_time(br
     broker.kill()
     killed = time.monotonic()
     wait_for(lambda: not fog.state, 1.0 + 1.5, "the relay to go off on the node")
+    off_ns = time.monotonic_ns()
     assert time.monotonic() - killed >= 0.8  # a blip shorter than the grace is ridden out
     assert any("no broker for 1 s" in line for line in rig.logs)
+    # back on the broker, the engine learns of it: the relay's state, and the event at the
+    # node's time of it (not at its late arrival)
+    told = []
+    relay.link.listeners.append(lambda *event: told.append(event))
+    broker.start()
+    wait_for(lambda: not relay.state, 5.0, "the engine's relay state to follow the node")
+    source, kind, value, host_ns = next(e for e in told if e[1] == "relay off")
+    assert (source, value["role"]) == (f"nodes.{NODE}", "cougher.fog")
+    assert host_ns is not None and abs(host_ns - off_ns) < 0.2e9, (host_ns - off_ns) / 1e9
 
 
 def test_a_relay_goes_off_when_the_engine_that_switched_it_on_dies(broker, rig):
@@ -510,6 +520,23 @@ def test_a_relay_goes_off_when_the_engine_that_switched_it_on_dies(broker, rig):
              "the engine's link back")
     relay.set(True)
     assert fog.state
+
+
+def test_a_second_node_of_the_same_name_is_refused_and_a_stale_status_is_not(broker, rig):
+    rig.serve(broker, {"cougher.fog": FakeRelay("cougher.fog")})
+    with pytest.raises(DeviceError, match=f"another node of that name is online on {broker.url}"):
+        rig.serve(broker, {"cougher.fog": FakeRelay("cougher.fog")})
+    # a retained "online" of a node that died unseen (no will) does not hold the name
+    rig.close()
+    stale = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id="stale")
+    stale.connect(broker.host, broker.port)
+    stale.loop_start()
+    stale.publish(wire.node_topic(NODE, "status"), wire.encode(
+        {"state": "online", "boot": "deadbeef", "node": NODE}), qos=1, retain=True
+    ).wait_for_publish(2.0)
+    stale.disconnect()
+    stale.loop_stop()
+    rig.serve(broker, {"cougher.fog": FakeRelay("cougher.fog")})
 
 
 # ---- what the broker carries that it should not --------------------------------------------
