@@ -179,7 +179,8 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool,
             engine = Engine(plan, opened, clock, recorder, world=world, ledger=ledger,
                             only=todo, confirm=operator.confirm, ask=_held(display, _ask),
                             progress=print, silent_limits=limits, status=status,
-                            placement=placement,
+                            placement=placement, node_wait_s=float(
+                                profile.broker.node_wait) if profile.broker else 600.0,
                             cough_detector=_cough_detector(given.get("cough_model"), opened,
                                                            testbed, recorder, clock))
             if resume:

@@ -206,6 +206,9 @@ class BrokerSettings(Model):
     """Accept a certificate for another host name (a test rig only)."""
     keepalive: PositiveDuration = "2 s"
     """The broker declares a silent client gone after 1.5 times this."""
+    node_wait: PositiveDuration = "10 min"
+    """How long a run paused by a node that went offline waits for it to come back (then it
+    resumes by itself) before the operator is asked."""
 
     @model_validator(mode="before")
     @classmethod

@@ -178,3 +178,81 @@ def test_resume_at_a_silent_sensor_goes_on_without_it_and_the_note_says_so_once(
     assert note == outcomes[0].note and note.count("pm-11 silent") == 1
     pm = Session(tmp_path / "s").pm
     assert pm[pm.sensor != "pm-11"]["t"].max() >= 180  # the others recorded the whole trial
+
+
+class RelayOnANode:
+    """A relay whose node goes away ``after_s`` after the fog machine first switches on, for
+    ``for_s`` seconds (virtual): ``health()`` says so and commands fail meanwhile, as a
+    ``driver: node`` relay does (a fake device wrapping the sim's)."""
+
+    def __init__(self, inner, world, *, after_s: float, for_s: float):
+        self.inner, self.world, self.role = inner, world, inner.role
+        self.after_s, self.for_s = after_s, for_s
+        self.gone_at: float | None = None
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def health(self):
+        now = self.world.clock.now_s
+        if self.gone_at is None and self.world.relays["fog"]:
+            self.gone_at = now + self.after_s
+        away = self.gone_at is not None and self.gone_at <= now < self.gone_at + self.for_s
+        return "node pi-cougher offline (lost)" if away else None
+
+    def set(self, on):
+        if self.health():
+            from aerosafe_daq.devices.base import DeviceNotConnectedError
+
+            raise DeviceNotConnectedError("node pi-cougher offline (lost): set not sent",
+                                          role=self.role)
+        self.inner.set(on)
+
+
+def _node_gone_run(tmp_path, for_s: float, node_wait_s: float):
+    from aerosafe_daq.orchestrator import Engine
+    from aerosafe_daq.recording import Recorder
+
+    plan = load_protocol(PROTOCOLS / "quickstart.yaml")
+    plan.steps = plan.steps[:1]
+    world, devices = sim_devices(plan, resolution_m=0.2)
+    devices["cougher.compressor"] = RelayOnANode(devices["cougher.compressor"], world,
+                                                 after_s=1.0, for_s=for_s)
+    asked = []
+    with Recorder(tmp_path / "s", clock=world.clock) as recorder:
+        engine = Engine(plan, devices, world.clock, recorder, world=world,
+                        node_wait_s=node_wait_s, ask=lambda why: asked.append(why) or "abort")
+        try:
+            engine.run()
+        finally:
+            assert world.relays == {"fog": False, "compressor": False}
+    return Session(tmp_path / "s"), asked
+
+
+def test_a_node_gone_mid_cough_pauses_naming_it_and_the_run_resumes_when_it_is_back(tmp_path):
+    session, asked = _node_gone_run(tmp_path, for_s=20.0, node_wait_s=60.0)
+    assert asked == []  # back within node_wait: nobody was asked
+    assert list(session.trials["status"]) == ["done"]
+    events = session.events
+    engine = events[events.source == "engine"]
+    assert [k for k in engine.kind if k in ("interlock", "paused", "device back",
+                                            "pause answer")] == \
+        ["interlock", "paused", "device back", "pause answer"]
+    assert "node pi-cougher offline (lost): cougher.compressor unreachable" in \
+        engine[engine.kind == "interlock"].value.iloc[0]
+    assert list(engine[engine.kind == "pause answer"].value) == ['"resume"']
+    # the node went during the fog: the cough fired after the pause, later by its length
+    valve = events[(events.source == "cougher.compressor") & events.kind.isin(["on", "off"])]
+    assert list(valve.kind) == ["on", "off"]
+    back = engine[engine.kind == "device back"].time.iloc[0]
+    assert (valve.time >= back).all()
+    assert "cut short" in session.trials["note"].iloc[0]
+
+
+def test_a_node_that_stays_gone_past_node_wait_asks_and_unattended_stops(tmp_path):
+    from aerosafe_daq.orchestrator import RunAborted
+
+    with pytest.raises(RunAborted, match="node pi-cougher offline"):
+        _node_gone_run(tmp_path, for_s=1e9, node_wait_s=5.0)
+    session = Session(tmp_path / "s")
+    assert list(session.trials["status"]) == ["aborted"]
