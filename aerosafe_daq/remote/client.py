@@ -366,10 +366,15 @@ class NodeLink:
         if not wait:
             return None
         try:
-            if not pending.done.wait(timeout_s):
-                raise DeviceTimeoutError(f"node {name} did not answer {op} within "
-                                         f"{timeout_s:g} s ({self.health(name) or 'online'})",
-                                         role=role)
+            deadline = time.monotonic() + timeout_s
+            while not pending.done.wait(min(0.1, max(0.0, deadline - time.monotonic()))):
+                problem = self.health(name)
+                if problem:  # it went away meanwhile: no answer will come (a goto, a pulse)
+                    raise DeviceNotConnectedError(f"{problem} during {op}: no answer will "
+                                                  "come", role=role)
+                if time.monotonic() >= deadline:
+                    raise DeviceTimeoutError(f"node {name} did not answer {op} within "
+                                             f"{timeout_s:g} s (online)", role=role)
         finally:
             with self._lock:
                 self._pending.pop(command_id, None)

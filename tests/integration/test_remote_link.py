@@ -71,6 +71,8 @@ class FakeRover(DeviceBase):
         self.calls: list[tuple] = []
         self.release = threading.Event()
         """Set to let a blocked ``pose`` return."""
+        self.posing = threading.Event()
+        """Set once a ``pose`` is under way on the node."""
 
     def goto(self, cell: tuple[int, int], heading: str, timeout_s: float | None = None) -> Pose:
         self.calls.append(("goto", cell, heading, timeout_s))
@@ -81,6 +83,7 @@ class FakeRover(DeviceBase):
         return Pose(cell, heading, False, x_m=cell[1] + 0.5, y_m=cell[0] + 0.5)
 
     def pose(self) -> Pose:
+        self.posing.set()
         self.release.wait(10.0)  # longer than any profile timeout here
         return Pose((0, 0), "N")
 
@@ -358,6 +361,30 @@ def test_a_node_that_stops_makes_its_devices_unhealthy_and_commands_fail_at_once
         relay.set(True)
     assert time.monotonic() - began < 0.5
     assert not fog.state
+
+
+def test_a_command_under_way_when_its_node_dies_fails_then_not_at_its_timeout(broker, rig):
+    rover = FakeRover()
+    server = rig.serve(broker, {"cougher.rover": rover})
+    device = rig.open(rig.profile(broker, ["cougher.rover"], timeout="8 s"), "cougher.rover")
+    failed: list[BaseException] = []
+
+    def ask() -> None:
+        try:
+            device.pose()  # blocks on the node until released
+        except DeviceError as exc:
+            failed.append(exc)
+
+    asking = threading.Thread(target=ask)
+    asking.start()
+    assert rover.posing.wait(3.0), "the command did not reach the node"
+    began = time.monotonic()
+    server.client.socket().shutdown(socket.SHUT_RDWR)  # the node dies: its will goes out
+    asking.join(5.0)
+    rover.release.set()
+    assert failed and isinstance(failed[0], DeviceNotConnectedError), failed
+    assert "during pose: no answer will come" in str(failed[0])
+    assert time.monotonic() - began < 3.0  # not the 8 s of the profile's timeout
 
 
 # ---- readings and clocks ----------------------------------------------------------------------
