@@ -306,8 +306,10 @@ class NodeLink:
                 break
             if time.monotonic() >= deadline:
                 why = f" ({node.reason})" if node.reason else ""
+                state = "not online (never heard of)" if node.state == "unknown" \
+                    and not node.reason else node.state
                 raise DeviceNotConnectedError(
-                    f"node {name!r} is {node.state}{why} on {self.config.url}: start "
+                    f"node {name!r} is {state}{why} on {self.config.url}: start "
                     f"`aerosafe node --name {name} --broker {self.config.url}` on its host")
             time.sleep(0.02)
         if role not in node.devices:
