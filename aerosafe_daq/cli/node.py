@@ -55,18 +55,14 @@ def node(
             verb = "is" if len(remote) == 1 else "are"
             raise ArgumentError(f"{profile}: {', '.join(remote)} {verb} itself on a node; a "
                                 "node serves its own devices")
-        settings = prof.broker
-        url = broker or (settings.url if settings else "")
-        if not url:
+        tls = {"ca_certs": ca_certs, "certfile": certfile, "keyfile": keyfile,
+               "tls_insecure": tls_insecure}
+        if prof.broker is not None:
+            config = BrokerConfig.from_settings(prof.broker, url=broker, **tls)
+        elif broker:
+            config = BrokerConfig.from_url(broker, **{k: v or None for k, v in tls.items()})
+        else:
             raise ArgumentError("give --broker mqtt://HOST:PORT (or a broker: in the profile)")
-        config = BrokerConfig.from_url(
-            url, username_env=settings.username_env if settings else "AEROSAFE_MQTT_USERNAME",
-            password_env=settings.password_env if settings else "AEROSAFE_MQTT_PASSWORD",
-            ca_certs=ca_certs or (settings.ca_certs if settings else None),
-            certfile=certfile or (settings.certfile if settings else None),
-            keyfile=keyfile or (settings.keyfile if settings else None),
-            tls_insecure=tls_insecure or bool(settings and settings.tls_insecure),
-            keepalive_s=max(1, round(float(settings.keepalive))) if settings else 2)
         roles = profile_roles(prof, [s.id for s in bed.sensors] if bed else None)
         if any(role == "sensors.*" for role, _ in roles):
             raise ArgumentError(f"{profile}: sensors \"*\" needs --testbed to say which "

@@ -16,6 +16,7 @@ from importlib.metadata import entry_points
 from typing import Any
 
 from ..clock import Clock, RealClock, SimClock
+from ..protocol.profile import role_kind
 from .base import Device, DeviceError, Operator
 
 ENTRY_POINT_GROUP = "aerosafe_daq.drivers"
@@ -60,22 +61,16 @@ class DeviceContext:
     environ: Mapping[str, str] = field(default_factory=lambda: dict(os.environ))
     """Where credentials are looked up (environment variables by default)."""
     broker: Any = None
-    """The profile's MQTT broker (``remote.wire.BrokerConfig``) for ``node`` devices."""
+    """The profile's MQTT broker for ``node`` devices: its ``BrokerSettings``, or a
+    ``remote.wire.BrokerConfig``."""
 
 
 def kind_of(role: str) -> str:
     """``sensors.pm-11`` -> ``sensor``, ``cougher.fog`` -> ``relay``, ..."""
-    if role.startswith("sensors."):
-        return "sensor"
-    if role in ("cougher.fog", "cougher.compressor"):
-        return "relay"
-    if role.endswith(".rover"):
-        return "rover"
-    if role == "purifier.fan":
-        return "purifier"
-    if role in ("ac", "microphone"):
-        return role
-    raise DeviceError(f"unknown device role {role!r}")
+    kind = role_kind(role)
+    if kind is None:
+        raise DeviceError(f"unknown device role {role!r}")
+    return kind
 
 
 def register(kind: str, driver: str, factory: Factory | str) -> None:
@@ -162,6 +157,5 @@ def context_for(profile: Any, testbed: Any, seed: int = 0, *,
             raise DeviceError("sim devices need a testbed to simulate (none was given)")
         world = World(testbed, clock=clock, seed=seed)
     context = DeviceContext(clock=clock, world=world)
-    if getattr(profile, "broker", None) is not None:
-        context.broker = profile.broker.config(context.environ)
+    context.broker = getattr(profile, "broker", None)
     return context

@@ -10,6 +10,7 @@ profile: the VeSync credentials come from environment variables or a file it nam
 from __future__ import annotations
 
 from typing import Annotated, Any, Literal
+from urllib.parse import urlsplit
 
 from pydantic import Field, PositiveInt, model_validator
 
@@ -21,6 +22,44 @@ from .testbed import Testbed
 
 ALL_SENSORS = "*"
 DEFAULT_ROVER_SPEED = "0.2 m/s"
+BROKER_PORTS = {"mqtt": 1883, "mqtts": 8883}
+
+
+def role_kind(role: str) -> str | None:
+    """``sensors.pm-11`` -> ``sensor``, ``cougher.fog`` -> ``relay``, ...; None for no role."""
+    if role.startswith("sensors."):
+        return "sensor"
+    if role in ("cougher.fog", "cougher.compressor"):
+        return "relay"
+    if role in ("cougher.rover", "purifier.rover"):
+        return "rover"
+    if role == "purifier.fan":
+        return "purifier"
+    if role in ("ac", "microphone"):
+        return role
+    return None
+
+
+def split_broker_url(url: str, username_env: str = "AEROSAFE_MQTT_USERNAME",
+                     password_env: str = "AEROSAFE_MQTT_PASSWORD") -> tuple[str, str, int]:
+    """``mqtt://HOST[:PORT]`` or ``mqtts://HOST[:PORT]`` -> (scheme, host, port); ValueError
+    saying what is wrong otherwise. A user name or password in the URL is refused: it would
+    end up in session files (they come from the environment variables named)."""
+    parts = urlsplit(url)
+    if parts.scheme not in BROKER_PORTS or not parts.hostname:
+        raise ValueError(f"broker {url!r}: write mqtt://HOST:PORT (or mqtts:// for TLS)")
+    if parts.username or parts.password:
+        raise ValueError(f"broker {url!r}: credentials never go in the URL; set "
+                         f"{username_env} and {password_env}")
+    if parts.path not in ("", "/"):
+        raise ValueError(f"broker {url!r}: no path after HOST:PORT")
+    try:
+        port = parts.port
+    except ValueError:
+        port = 0
+    if port == 0:
+        raise ValueError(f"broker {url!r}: the port is not a number from 1 to 65535")
+    return parts.scheme, parts.hostname, port or BROKER_PORTS[parts.scheme]
 
 
 class SensorSettings(Model):
@@ -210,6 +249,11 @@ class BrokerSettings(Model):
     """How long a run paused by a node that went offline waits for it to come back (then it
     resumes by itself) before the operator is asked."""
 
+    @model_validator(mode="after")
+    def _url(self) -> BrokerSettings:
+        split_broker_url(self.url, self.username_env, self.password_env)
+        return self
+
     @model_validator(mode="before")
     @classmethod
     def _url_alone(cls, data: Any) -> Any:
@@ -219,15 +263,6 @@ class BrokerSettings(Model):
             raise ValueError("credentials never go in a profile: set the environment "
                              "variables named by username_env/password_env")
         return data
-
-    def config(self, environ: Any = None) -> Any:
-        from ..remote.wire import BrokerConfig
-
-        return BrokerConfig.from_url(
-            self.url, environ=environ, username_env=self.username_env,
-            password_env=self.password_env, ca_certs=self.ca_certs, certfile=self.certfile,
-            keyfile=self.keyfile, tls_insecure=self.tls_insecure,
-            keepalive_s=max(1, round(float(self.keepalive))))
 
 
 def _by_driver(union: Any) -> Any:
@@ -317,9 +352,6 @@ def _entries(profile: DeviceProfile) -> list[tuple[tuple[str, ...], str, Any]]:
 
 
 def _check_nodes(profile: DeviceProfile, source: Source) -> list[Problem]:
-    from ..devices.base import DeviceError
-    from ..devices.registry import kind_of
-
     problems = []
     remote = [(path, role, e) for path, role, e in _entries(profile) if e.driver == "node"]
     if remote and profile.broker is None:
@@ -333,22 +365,11 @@ def _check_nodes(profile: DeviceProfile, source: Source) -> list[Problem]:
                                            "remote sensor, e.g. pm-11: {driver: node, node: "
                                            "NAME, device: sensors.pm-11}", key=True))
             continue
-        mine = kind_of(role)
-        try:
-            theirs = kind_of(entry.device)
-        except DeviceError:
-            theirs = None
+        mine, theirs = role_kind(role), role_kind(entry.device)
         if theirs != mine:
             what = "no role of a node" if theirs is None else f"a {theirs}"
             problems.append(source.problem((*path, "device"), f"{role} is a {mine}, but "
                                            f"device {entry.device!r} is {what} (write the role "
                                            "as the node's profile names it, e.g. "
                                            "sensors.pm-11 or cougher.fog)"))
-    if profile.broker is not None:
-        from ..remote.wire import BrokerConfig
-
-        try:
-            BrokerConfig.from_url(profile.broker.url, environ={})
-        except DeviceError as exc:
-            problems.append(source.problem(("broker",), str(exc)))
     return problems

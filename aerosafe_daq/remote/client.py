@@ -113,6 +113,7 @@ class NodeLink:
         clock, their events; ``host_ns`` on our clock when the node stamped it, else None."""
         self.relays_off: dict[tuple[str, str], int] = {}
         """(node, relay role) -> our monotonic ns when the node said it switched it off."""
+        self._offs_told: set[tuple[str, str, Any]] = set()
         self.garbage = 0
         """Messages that were not JSON objects (counted, dropped)."""
         self.closed = False
@@ -134,7 +135,8 @@ class NodeLink:
         self.client.on_disconnect = self._on_disconnect
         self.client.on_message = self._on_message
         try:
-            self.client.connect_async(config.host, config.port, keepalive=config.keepalive_s)
+            # at once, so a refused or unknown host is said now; reconnects are the loop's
+            self.client.connect(config.host, config.port, keepalive=config.keepalive_s)
         except (OSError, ValueError) as exc:
             raise wire.connect_error(config, exc) from None
         self.client.loop_start()
@@ -223,15 +225,33 @@ class NodeLink:
         """A node's event, stamped on our clock when the node's clock is known (an event of
         a broker outage arrives late, but keeps its time)."""
         kind, role = str(body.get("kind", "event")), str(body.get("role", ""))
+        if kind == "relay off":
+            self._relay_off(name, role, body, arrived_ns)
+            return
+        self._tell(f"nodes.{name}", kind, {"role": role, "message": body.get("message")},
+                   self._our_ns(name, body))
+
+    def _our_ns(self, name: str, body: dict[str, Any]) -> int | None:
+        """A node's ``node_ns`` stamp of this boot on our clock; None when not known."""
         with self._lock:
             node = self.nodes.get(name)
-            same = node is not None and node.offset_ns is not None \
-                and body.get("boot") == node.boot and isinstance(body.get("node_ns"), int)
-            host_ns = int(body["node_ns"]) - node.offset_ns if same else None
-            if kind == "relay off":
-                self.relays_off[(name, role)] = host_ns if host_ns is not None else arrived_ns
-        self._tell(f"nodes.{name}", kind, {"role": role, "message": body.get("message")},
-                   host_ns)
+            if node is None or node.offset_ns is None or body.get("boot", node.boot) != node.boot \
+                    or not isinstance(body.get("node_ns"), int):
+                return None
+            return int(body["node_ns"]) - node.offset_ns
+
+    def _relay_off(self, name: str, role: str, off: dict[str, Any], arrived_ns: int) -> None:
+        """The node switched a relay off by itself: from its event, or from its status (the
+        event may have gone out while this engine was away); told once."""
+        host_ns = self._our_ns(name, off)
+        key = (name, role, off.get("node_ns"))
+        with self._lock:
+            if key in self._offs_told:
+                return
+            self._offs_told.add(key)
+            self.relays_off[(name, role)] = host_ns if host_ns is not None else arrived_ns
+        self._tell(f"nodes.{name}", "relay off",
+                   {"role": role, "message": off.get("message", off.get("why"))}, host_ns)
 
     def _status(self, name: str, body: dict[str, Any]) -> None:
         with self._lock:
@@ -249,6 +269,8 @@ class NodeLink:
                                                  f"{wire.SCHEMA}: run the same version"
         if node.state != before:
             self._tell(f"nodes.{name}", node.state, {"reason": node.reason, "boot": node.boot})
+        for role, off in dict(body.get("safety_off") or {}).items():
+            self._relay_off(name, role, {**off, "boot": node.boot}, time.monotonic_ns())
         if node.state == "online" and node.users and node.offset_ns is None:
             threading.Thread(target=self._probe_quietly, args=(name,), daemon=True).start()
 
@@ -441,10 +463,12 @@ class NodeDevice(DeviceBase):
         super().__init__(role)
         self.settings, self.node_name, self.remote = settings, settings.node, settings.device
         self.timeout_s = float(settings.timeout)
-        self.config = getattr(context, "broker", None)
-        if self.config is None:
+        broker = getattr(context, "broker", None)
+        if broker is None:
             raise DeviceError("a driver: node device needs the profile's top-level broker: "
                               "mqtt://HOST:PORT", role=role)
+        self.config = broker if isinstance(broker, wire.BrokerConfig) else \
+            wire.BrokerConfig.from_settings(broker, getattr(context, "environ", None))
         self.link: NodeLink | None = None
         self._info: dict[str, Any] = {}
 

@@ -88,6 +88,10 @@ class NodeServer:
         self._lost_since: float | None = time.monotonic()
         self._relays_on: dict[str, str] = {}
         """Relay role -> the engine that switched it on."""
+        self._safety_off: dict[str, dict[str, Any]] = {}
+        """Relay role -> when (node ns) and why this node switched it off by itself, until an
+        engine switches it again; in the retained status, so an engine that was away when the
+        event went out still learns of it."""
         self._pool = ThreadPoolExecutor(max_workers=8, thread_name_prefix=f"node-{name}")
         self._stop = threading.Event()
         self._status_topic = wire.node_topic(self.name, "status")
@@ -112,8 +116,9 @@ class NodeServer:
     def start(self, timeout_s: float = 10.0) -> None:
         """Connect (waiting up to ``timeout_s`` for the broker), then serve in the background."""
         try:
-            self.client.connect_async(self.config.host, self.config.port,
-                                      keepalive=self.config.keepalive_s)
+            # at once, so a refused or unknown host is said now; reconnects are the loop's
+            self.client.connect(self.config.host, self.config.port,
+                                keepalive=self.config.keepalive_s)
         except (OSError, ValueError) as exc:
             raise wire.connect_error(self.config, exc) from None
         self.client.loop_start()
@@ -158,8 +163,11 @@ class NodeServer:
 
     # ---- the connection ----------------------------------------------------------------------
     def _status(self, state: str, reason: str = "") -> dict[str, Any]:
+        with self._lock:
+            safety_off = {role: dict(off) for role, off in self._safety_off.items()}
         return {"schema": wire.SCHEMA, "node": self.name, "state": state, "reason": reason,
                 "boot": self.boot, "host": socket.gethostname(), "pid": os.getpid(),
+                "safety_off": safety_off,
                 "devices": {role: {"kind": kind, **self.devices[role].describe().to_dict()}
                             for role, kind in self.kinds.items()}}
 
@@ -249,13 +257,22 @@ class NodeServer:
                 continue
             if was_on:
                 self.log(f"node {self.name}: {role} off ({why})")
-                self._event("relay off", role, why)
+                node_ns = self.clock.monotonic_ns()
+                with self._lock:
+                    self._safety_off[role] = {"node_ns": node_ns, "why": why}
+                self._event("relay off", role, why, node_ns)
+                if self.client.is_connected():  # else the status says it at the reconnect
+                    with contextlib.suppress(Exception):
+                        self.client.publish(self._status_topic,
+                                            wire.encode(self._status("online")),
+                                            qos=wire.QOS, retain=True)
 
-    def _event(self, kind: str, role: str, message: str) -> None:
+    def _event(self, kind: str, role: str, message: str, node_ns: int | None = None) -> None:
         with contextlib.suppress(Exception):
             self.client.publish(wire.node_topic(self.name, "event"), wire.encode(
                 {"kind": kind, "role": role, "message": message,
-                 "node_ns": self.clock.monotonic_ns(), "boot": self.boot}), qos=wire.QOS)
+                 "node_ns": self.clock.monotonic_ns() if node_ns is None else node_ns,
+                 "boot": self.boot}), qos=wire.QOS)
 
     # ---- readings ----------------------------------------------------------------------------
     def _publish_sample(self, sensor: str, sample: PmSample) -> None:
@@ -344,5 +361,6 @@ class NodeServer:
                     self._relays_on[role] = body["from"]
                 else:
                     self._relays_on.pop(role, None)
+                self._safety_off.pop(role, None)
         return result
 

@@ -21,6 +21,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from ..devices.base import DeviceError, DeviceNotConnectedError
+from ..protocol.profile import split_broker_url
 
 ROOT = "aerosafe"
 QOS = 1
@@ -28,7 +29,7 @@ SCHEMA = 1
 """Version of the message layouts, in a node's status: an engine treats a node of another
 version as offline (saying so), so nothing is sent to it."""
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
-DEFAULT_PORT, DEFAULT_TLS_PORT = 1883, 8883
+DEFAULT_TLS_PORT = 8883
 DEFAULT_KEEPALIVE_S = 2
 """MQTT keepalive: the broker declares a silent client gone after 1.5 times this."""
 USERNAME_ENV, PASSWORD_ENV = "AEROSAFE_MQTT_USERNAME", "AEROSAFE_MQTT_PASSWORD"
@@ -107,32 +108,34 @@ class BrokerConfig:
                  ca_certs: str | None = None, certfile: str | None = None,
                  keyfile: str | None = None, tls_insecure: bool = False,
                  keepalive_s: int = DEFAULT_KEEPALIVE_S) -> BrokerConfig:
-        """``mqtt://HOST[:PORT]`` or ``mqtts://HOST[:PORT]``; a user name in the URL is not
-        accepted (it would end up in session files): it comes from ``username_env``."""
-        parts = urlsplit(url)
-        if parts.scheme not in ("mqtt", "mqtts") or not parts.hostname:
-            raise DeviceError(f"broker {url!r}: write mqtt://HOST:PORT (or mqtts:// for TLS)")
-        if parts.username or parts.password:
-            raise DeviceError(f"broker {url!r}: credentials never go in the URL; set "
-                              f"{username_env} and {password_env}")
-        if parts.path not in ("", "/"):
-            raise DeviceError(f"broker {url!r}: no path after HOST:PORT")
+        """``mqtt://HOST[:PORT]`` or ``mqtts://HOST[:PORT]``, credentials from the
+        environment (``protocol.profile.split_broker_url`` says what a URL may be)."""
         try:
-            port = parts.port
-            if port == 0:
-                raise ValueError("port 0")
-        except ValueError:
-            raise DeviceError(f"broker {url!r}: the port is not a number from 1 to 65535"
-                              ) from None
-        tls = parts.scheme == "mqtts" or bool(ca_certs or certfile)
+            scheme, host, port = split_broker_url(url, username_env, password_env)
+        except ValueError as exc:
+            raise DeviceError(str(exc)) from None
         env = os.environ if environ is None else environ
         username, password = env.get(username_env) or None, env.get(password_env) or None
         if password and not username:
             raise DeviceError(f"broker {url!r}: {password_env} is set but {username_env} is not")
-        return cls(parts.hostname,
-                   port if port is not None else (DEFAULT_TLS_PORT if tls else DEFAULT_PORT), tls,
-                   username, password, ca_certs, certfile, keyfile, tls_insecure,
-                   max(1, int(keepalive_s)))
+        tls = scheme == "mqtts" or bool(ca_certs or certfile)
+        if tls and scheme == "mqtt" and urlsplit(url).port is None:
+            port = DEFAULT_TLS_PORT
+        return cls(host, port, tls, username, password, ca_certs, certfile, keyfile,
+                   tls_insecure, max(1, int(keepalive_s)))
+
+    @classmethod
+    def from_settings(cls, settings: Any, environ: Mapping[str, str] | None = None,
+                      **overrides: Any) -> BrokerConfig:
+        """From a profile's ``broker:`` (``BrokerSettings``); ``overrides`` (the node's
+        command line) win over its keys where they are not empty."""
+        given = {"url": settings.url, "username_env": settings.username_env,
+                 "password_env": settings.password_env, "ca_certs": settings.ca_certs,
+                 "certfile": settings.certfile, "keyfile": settings.keyfile,
+                 "tls_insecure": settings.tls_insecure,
+                 "keepalive_s": max(1, round(float(settings.keepalive)))}
+        given |= {k: v for k, v in overrides.items() if v}
+        return cls.from_url(given.pop("url"), environ=environ, **given)
 
 
 _CONNACK_HINTS = {
@@ -175,7 +178,7 @@ def no_delay(client: Any) -> None:
 
 def connect_error(config: BrokerConfig, reason: Any) -> DeviceNotConnectedError:
     """The one-line error of a refused or failed connection to the broker."""
-    text = str(reason)
+    text = reason.strerror if isinstance(reason, OSError) and reason.strerror else str(reason)
     hint = _CONNACK_HINTS.get(text, "is the broker running there, and reachable from here?")
     hint = hint.format(user=USERNAME_ENV, password=PASSWORD_ENV)
     return DeviceNotConnectedError(f"MQTT broker {config.url}: {text}; {hint}")

@@ -198,7 +198,8 @@ class Rig:
 
     def open(self, profile, role: str, environ: dict | None = None):
         """The engine's device of ``role``, connected (``driver: node``)."""
-        context = DeviceContext(broker=profile.broker.config(environ=environ or {}))
+        config = wire.BrokerConfig.from_settings(profile.broker, environ=environ or {})
+        context = DeviceContext(broker=config)
         device = open_device(role, profile.entry(role), context)
         assert device.describe().driver == "node"
         device.connect()

@@ -84,10 +84,10 @@ def test_a_bare_string_broker_works_and_its_credentials_come_from_the_environmen
     path = profile(lab, f"cougher:\n{FOG}\n", broker="mqtt://broker.lab:1884")
     loaded = load_profile(path, TESTBED)
     assert loaded.broker.url == "mqtt://broker.lab:1884"
-    config = loaded.broker.config(environ=ENV)
+    config = BrokerConfig.from_settings(loaded.broker, environ=ENV)
     assert (config.host, config.port, config.tls) == ("broker.lab", 1884, False)
     assert (config.username, config.password) == ("u", "p")
-    assert loaded.broker.config(environ={}).username is None
+    assert BrokerConfig.from_settings(loaded.broker, environ={}).username is None
 
 
 def test_the_broker_entry_names_its_own_environment_variables_and_tls(lab, tmp_path):
@@ -95,7 +95,7 @@ def test_the_broker_entry_names_its_own_environment_variables_and_tls(lab, tmp_p
     path = profile(lab, f"cougher:\n{FOG}\n", broker=(
         f'{{url: "mqtts://broker.lab", username_env: LAB_USER, password_env: LAB_PW, '
         f'ca_certs: "{ca}", keepalive: 5 s}}'))
-    config = load_profile(path, TESTBED).broker.config(
+    config = BrokerConfig.from_settings(load_profile(path, TESTBED).broker,
         environ={"LAB_USER": "node", "LAB_PW": "pw", **ENV})
     assert (config.username, config.password) == ("node", "pw")
     assert (config.tls, config.port, config.ca_certs, config.keepalive_s) == (
@@ -110,8 +110,9 @@ def test_a_profile_with_node_devices_is_not_all_simulated(lab, monkeypatch):
         context_for(loaded, TESTBED, real_time=False)
     monkeypatch.setenv("AEROSAFE_MQTT_USERNAME", "u")
     monkeypatch.setenv("AEROSAFE_MQTT_PASSWORD", "p")
-    context = context_for(loaded, TESTBED)
-    assert context.broker == BrokerConfig("127.0.0.1", 1883, username="u", password="p")
+    context = context_for(loaded, TESTBED)  # what a node device connects with
+    assert BrokerConfig.from_settings(context.broker, context.environ) == \
+        BrokerConfig("127.0.0.1", 1883, username="u", password="p")
 
 
 def test_a_node_device_profile_without_a_testbed_is_still_checked(lab):
