@@ -124,6 +124,7 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool,
 
     profile, testbed = plan.profile, plan.testbed
     placement = _placement(plan, given.get("placement_model"))  # before anything moves
+    cough_model = _cough_model(given.get("cough_model"), profile)
     roles = profile_roles(profile, [s.id for s in testbed.sensors])
     status = RunStatus(protocol=plan.name)
     display = LiveDisplay(status, console, grid=grid_of(testbed))
@@ -181,8 +182,8 @@ def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool,
                             progress=print, silent_limits=limits, status=status,
                             placement=placement, node_wait_s=float(
                                 profile.broker.node_wait) if profile.broker else 600.0,
-                            cough_detector=_cough_detector(given.get("cough_model"), opened,
-                                                           testbed, recorder, clock))
+                            cough_detector=_cough_detector(cough_model, opened, testbed,
+                                                           recorder, clock))
             if resume:
                 print(f"resuming {session}: {len(todo)} of {len(plan.trials)} trials to run "
                       f"(trials {', '.join(str(i) for i in todo)})")
@@ -212,19 +213,28 @@ def _live_view(stack: contextlib.ExitStack, testbed, session: Path, audio: bool)
     return live
 
 
-def _cough_detector(model_dir: str | None, opened: dict, testbed, recorder, clock):
-    """The live cough detector of ``--cough-model`` on the microphone (none: ``None``)."""
+def _cough_model(model_dir: str | None, profile):
+    """The classifier of ``--cough-model`` (none: ``None``), loaded before anything moves or
+    any session folder is made, so a bad run folder costs nothing."""
     if not model_dir:
         return None
-    mic = opened.get("microphone")
-    if mic is None:
+    if profile.microphone is None:
         raise ArgumentError("--cough-model needs a microphone in the device profile (e.g. "
                             "devices/sim-audio.yaml)")
+    from ..audio.classifier import CoughDetector
+
+    return CoughDetector.load(Path(model_dir))
+
+
+def _cough_detector(model, opened: dict, testbed, recorder, clock):
+    """The live cough detector of ``--cough-model`` on the microphone (none: ``None``)."""
+    if model is None:
+        return None
     from ..audio.live import LiveDetector
     from ..clock import SimClock
 
-    return LiveDetector.from_run(model_dir, mic.samplerate, testbed=testbed, recorder=recorder,
-                                 threaded=not isinstance(clock, SimClock))
+    return LiveDetector(model, opened["microphone"].samplerate, testbed=testbed,
+                        recorder=recorder, threaded=not isinstance(clock, SimClock))
 
 
 def _placement(plan, model_dir: str | None):

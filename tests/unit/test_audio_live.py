@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from aerosafe_daq.audio import live as live_mod
+from aerosafe_daq.audio.classifier import CoughDetector
 from aerosafe_daq.audio.frontend import FrontEnd
 from aerosafe_daq.audio.live import LiveDetector
 from aerosafe_daq.cli import app
@@ -150,11 +150,11 @@ def test_run_with_a_cough_model_records_cough_events_and_places_from_them(tmp_pa
     protocol = Lab(tmp_path / "lab").write("short.yaml", SHORT)
     loaded = []
 
-    def from_run(run_dir, samplerate, **kw):
+    def load(run_dir):
         loaded.append(Path(run_dir))
-        return LiveDetector(LoudIsCough(), samplerate, **kw)
+        return LoudIsCough()
 
-    monkeypatch.setattr(live_mod.LiveDetector, "from_run", staticmethod(from_run))
+    monkeypatch.setattr(CoughDetector, "load", staticmethod(load))
     out = tmp_path / "session"
     result = CliRunner().invoke(app, ["run", str(protocol), "--out", str(out),
                                       "--cough-model", str(tmp_path / "model")])
@@ -168,3 +168,13 @@ def test_run_with_a_cough_model_records_cough_events_and_places_from_them(tmp_pa
     assert [json.loads(v)["cell"] for v in heard.value] == [[0, 2], [2, 0]]
     decision = events[(events.source == "placement") & (events.kind == "decision")]
     assert len(decision) == 1 and json.loads(decision.value.iloc[0])["heard"] == "microphone"
+
+
+def test_a_cough_model_that_cannot_be_loaded_stops_the_run_before_any_session_is_made(tmp_path):
+    protocol = Lab(tmp_path / "lab").write("short.yaml", SHORT)
+    out = tmp_path / "session"
+    result = CliRunner().invoke(app, ["run", str(protocol), "--out", str(out),
+                                      "--cough-model", str(tmp_path / "no-such-model")])
+    assert result.exit_code == 2, result.output
+    assert "no-such-model" in result.output
+    assert not out.exists()  # nothing made, nothing moved
