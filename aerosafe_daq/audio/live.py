@@ -72,6 +72,7 @@ class LiveDetector:
         self.heard: queue.Queue[LiveCough] = queue.Queue()
         self.dropped = 0
         """Windows not scored because the worker fell behind (``max_pending`` waiting)."""
+        self.scored = self.coughs = 0
         self.errors: list[str] = []
         self._jobs: queue.Queue = queue.Queue(maxsize=max_pending)
         self._buffer: np.ndarray | None = None
@@ -94,11 +95,16 @@ class LiveDetector:
             self._thread.start()
 
     def stop(self) -> None:
-        """Score the windows still waiting, then end the worker."""
+        """Score the windows still waiting, end the worker, and record how it went (the
+        event ``microphone / detector``: windows scored and dropped, coughs, errors)."""
         if self._thread is not None:
             self._jobs.put(None)
             self._thread.join()
             self._thread = None
+        if self.recorder is not None and (self.scored or self.dropped):
+            self.recorder.event(SOURCE, "detector", {
+                "windows_scored": self.scored, "windows_dropped": self.dropped,
+                "coughs": self.coughs, "errors": list(self.errors)})
 
     # ---- the audio side (the microphone's callback) --------------------------------------
     def feed(self, block: Any) -> None:
@@ -147,12 +153,14 @@ class LiveDetector:
         mono = to_mono_16k(window, self.samplerate, fe.sample_rate_hz)
         patches = fe.patches(mono)[:1]
         p = float(self.model.predict_patches(patches)[0]) if len(patches) else 0.0
+        self.scored += 1
         hit = p >= self.model.threshold
         first = hit and not self._previous_hit
         self._previous_hit = hit
         if not first:
             return None
         cough = LiveCough(adc_ns / 1e9, p, self._cell(window), adc_ns)
+        self.coughs += 1
         if self.recorder is not None:
             self.recorder.event(SOURCE, KIND, cough.to_dict(), host_ns=adc_ns)
         self.heard.put(cough)

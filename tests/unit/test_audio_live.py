@@ -83,9 +83,13 @@ def test_one_cough_is_one_event_with_its_cell(testbed, threaded):
     assert len(heard) == 1 and heard[0].cell == (0, 2)
     # the window holding the onset at 1 + 2 s: the windows start every 0.96 s from 1 s
     assert heard[0].t_s == pytest.approx(1 + 1.92) and heard[0].confidence == 1.0
-    assert recorder.rows == [("microphone", "cough_detected",
-                              {"t_s": 2.92, "confidence": 1.0, "cell": [0, 2]}, 2_920_000_000)]
+    assert recorder.rows[0] == ("microphone", "cough_detected",
+                                {"t_s": 2.92, "confidence": 1.0, "cell": [0, 2]}, 2_920_000_000)
     assert det.model.calls == 5 and det.dropped == 0  # 5 s: windows at 0, 0.96 ... 3.84 s
+    # at the end, how the detector did, for the recording
+    assert recorder.rows[1][:3] == ("microphone", "detector", {
+        "windows_scored": 5, "windows_dropped": 0, "coughs": 1, "errors": []})
+    assert len(recorder.rows) == 2
 
 
 def test_windows_are_cut_at_the_vggish_hop_across_blocks(testbed):
@@ -107,7 +111,8 @@ def test_a_slow_model_drops_windows_but_never_blocks_the_callback(testbed):
             gate.wait()
             return super().predict_patches(patches)
 
-    det = LiveDetector(Stuck(), FS, threaded=True, max_pending=2)
+    recorder = Events()
+    det = LiveDetector(Stuck(), FS, threaded=True, max_pending=2, recorder=recorder)
     det.start()
     began = time.perf_counter()
     for block in blocks_of(np.zeros((10 * FS, 4), np.int16)):
@@ -115,6 +120,9 @@ def test_a_slow_model_drops_windows_but_never_blocks_the_callback(testbed):
     assert time.perf_counter() - began < 2.0 and det.dropped >= 5
     gate.set()
     det.stop()
+    summary = [value for source, kind, value, _ in recorder.rows if kind == "detector"]
+    assert summary and summary[0]["windows_dropped"] == det.dropped  # the recording says so
+    assert summary[0]["windows_scored"] + det.dropped == 10  # every window of 10 s accounted
 
 
 def test_a_window_that_cannot_be_localized_has_no_cell(testbed):
