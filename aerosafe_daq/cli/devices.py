@@ -74,6 +74,59 @@ def check(
         raise typer.Exit(1)
 
 
+@app.command("nodes")
+def nodes(
+    broker: str = typer.Option(..., help="mqtt://HOST:PORT (mqtts:// for TLS); user and "
+                               "password from AEROSAFE_MQTT_USERNAME / AEROSAFE_MQTT_PASSWORD."),
+    ca_certs: str = typer.Option("", help="TLS: CA bundle that signed the broker's "
+                                 "certificate."),
+    wait: float = typer.Option(1.0, help="Seconds to listen for the nodes' statuses."),
+    as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
+) -> None:
+    """The ``aerosafe node`` processes a broker knows of: online or not, their devices, and
+    the round trip and clock offset of each online one; exit 1 if none is online."""
+    with reporting():
+        from ..remote.client import NodeLink
+        from ..remote.wire import BrokerConfig
+
+        link = NodeLink(BrokerConfig.from_url(broker, ca_certs=ca_certs or None))
+        try:
+            time.sleep(max(0.1, wait))  # retained statuses come at once; a late one within
+            found = []
+            for name, node in sorted(link.nodes.items()):
+                row = {"node": name, "state": node.state, "reason": node.reason,
+                       "boot": node.boot, "devices": sorted(node.devices),
+                       "rtt_ms": None, "clock_offset_ms": None}
+                if node.state == "online":
+                    try:
+                        offset, rtt = link.probe(name, n=4)
+                        row.update(rtt_ms=round(rtt / 1e6, 3),
+                                   clock_offset_ms=round(offset / 1e6, 3))
+                    except AerosafeError as exc:
+                        row["reason"] = f"online, but: {exc}"
+                found.append(row)
+        finally:
+            link.close()
+    if as_json:
+        print(json.dumps({"broker": broker, "nodes": found}, indent=2))
+    elif not found:
+        console.print(f"no node has said anything on {broker} (start `aerosafe node` on the "
+                      "hosts, with the same broker)")
+    else:
+        table = Table(title=f"nodes on {broker}")
+        for column in ("node", "state", "devices", "round trip", "clock offset"):
+            table.add_column(column)
+        for r in found:
+            state = r["state"] + (f" ({r['reason']})" if r["reason"] else "")
+            table.add_row(r["node"], state if r["state"] == "online" else f"[red]{state}[/]",
+                          ", ".join(r["devices"]),
+                          "" if r["rtt_ms"] is None else f"{r['rtt_ms']:.2f} ms",
+                          "" if r["clock_offset_ms"] is None else f"{r['clock_offset_ms']:+.2f} ms")
+        console.print(table)
+    if not any(r["state"] == "online" for r in found):
+        raise typer.Exit(1)
+
+
 def _check_one(role: str, entry: Any, context: DeviceContext, actuate: bool) -> dict:
     result: dict[str, Any] = {"role": role, "driver": entry.driver, "ok": False, "detail": {},
                               "error": None}

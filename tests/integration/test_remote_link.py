@@ -567,6 +567,29 @@ def test_a_second_node_of_the_same_name_is_refused_and_a_stale_status_is_not(bro
     rig.serve(broker, {"cougher.fog": FakeRelay("cougher.fog")})
 
 
+def test_devices_nodes_lists_what_the_broker_knows_with_round_trips(broker, rig):
+    import json
+
+    from typer.testing import CliRunner
+
+    from aerosafe_daq.cli import app
+
+    runner = CliRunner()
+    empty = runner.invoke(app, ["devices", "nodes", "--broker", broker.url, "--wait", "0.3"])
+    assert empty.exit_code == 1 and "no node has said anything" in empty.output
+    rig.serve(broker, {"cougher.fog": FakeRelay("cougher.fog")}, name="pi-relays")
+    rig.serve(broker, {"cougher.rover": FakeRover()}, name="pi-rover").close()  # says offline
+    result = runner.invoke(app, ["devices", "nodes", "--broker", broker.url, "--wait", "0.5",
+                                 "--json"])
+    assert result.exit_code == 0, result.output
+    rows = {r["node"]: r for r in json.loads(result.output)["nodes"]}
+    assert rows["pi-relays"]["state"] == "online"
+    assert rows["pi-relays"]["devices"] == ["cougher.fog"]
+    assert 0 < rows["pi-relays"]["rtt_ms"] < 100  # measured, by clock probes
+    assert abs(rows["pi-relays"]["clock_offset_ms"]) < 50  # one host, one clock
+    assert (rows["pi-rover"]["state"], rows["pi-rover"]["reason"]) == ("offline", "stopped")
+
+
 # ---- what the broker carries that it should not --------------------------------------------
 def test_garbage_is_ignored_by_the_node_and_counted_by_the_link(broker, rig):
     fog = FakeRelay("cougher.fog")
