@@ -14,6 +14,10 @@ What ends a trial early, and what happens then (``docs/running.md``):
 - a sensor silent for longer than its ``silent_limit``: relays off, the trial is marked and the
   run pauses; the operator answers resume, skip (the trial ends ``skipped``) or abort (the run
   stops; ``--resume`` carries on later);
+- a remote device (``driver: node``) whose node went offline, or the broker: relays off and
+  the run pauses naming it; it resumes by itself once every remote device is back and each
+  remote sensor has read again, or asks the operator after ``node_wait_s``
+  (``docs/multi-host.md``);
 - :meth:`Engine.request_pause` (the CLI's Ctrl-C): the same pause and question;
 - :meth:`Engine.request_stop` (the CLI's SIGTERM, after it switched the relays off itself):
   the trial ends ``interrupted`` and :class:`RunTerminated` goes up, at the engine's next
@@ -566,17 +570,22 @@ class Engine:
     def _wait_back(self, device: Any) -> str | None:
         """Wait up to ``node_wait_s`` for a remote device to be reachable again: ``resume``
         when it is (every remote device, and a reading from each remote sensor since), None
-        when it is not (the operator is asked then). A stop request ends the wait."""
+        when it is not (the operator is asked then). A stop request ends the wait; a pause
+        request (Ctrl-C) asks the operator at once."""
         deadline = self.clock.now_s + self.node_wait_s
         back_at: float | None = None
         while self.clock.now_s < deadline:
             if self._stop_asked:
                 raise RunTerminated(self._stop_asked)
+            if self._pause_asked:
+                self._pause_asked = False
+                return None
             if any(d.health() for _, d in self._watched):
                 back_at = None
             elif back_at is None:
                 back_at = self.clock.now_s
-                self.recorder.event("engine", "device back", device.health() or "reachable")
+                self.recorder.event("engine", "device back",
+                                    f"{getattr(device, 'role', 'the device')} reachable")
             elif self._remote_sensors_read_since(back_at):
                 return "resume"
             self.clock.sleep(0.1)

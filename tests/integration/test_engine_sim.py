@@ -209,19 +209,35 @@ class RelayOnANode:
         self.inner.set(on)
 
 
-def _node_gone_run(tmp_path, for_s: float, node_wait_s: float):
+def _node_gone_run(tmp_path, for_s: float, node_wait_s: float,
+                   ctrl_c_after_s: float | None = None):
     from aerosafe_daq.orchestrator import Engine
     from aerosafe_daq.recording import Recorder
 
     plan = load_protocol(PROTOCOLS / "quickstart.yaml")
     plan.steps = plan.steps[:1]
     world, devices = sim_devices(plan, resolution_m=0.2)
-    devices["cougher.compressor"] = RelayOnANode(devices["cougher.compressor"], world,
-                                                 after_s=1.0, for_s=for_s)
+    relay = RelayOnANode(devices["cougher.compressor"], world, after_s=1.0, for_s=for_s)
+    devices["cougher.compressor"] = relay
     asked = []
+
+    def ask(why: str) -> str:
+        asked.append((why, world.clock.now_s - relay.gone_at))
+        return "abort"
+
     with Recorder(tmp_path / "s", clock=world.clock) as recorder:
         engine = Engine(plan, devices, world.clock, recorder, world=world,
-                        node_wait_s=node_wait_s, ask=lambda why: asked.append(why) or "abort")
+                        node_wait_s=node_wait_s, ask=ask)
+        if ctrl_c_after_s is not None:  # the operator presses Ctrl-C while the run waits
+            health = relay.health
+
+            def health_then_ctrl_c():
+                problem = health()
+                if problem and world.clock.now_s - relay.gone_at >= ctrl_c_after_s:
+                    engine.request_pause()
+                return problem
+
+            relay.health = health_then_ctrl_c
         try:
             engine.run()
         finally:
@@ -256,3 +272,14 @@ def test_a_node_that_stays_gone_past_node_wait_asks_and_unattended_stops(tmp_pat
         _node_gone_run(tmp_path, for_s=1e9, node_wait_s=5.0)
     session = Session(tmp_path / "s")
     assert list(session.trials["status"]) == ["aborted"]
+
+
+def test_ctrl_c_while_the_run_waits_for_a_node_asks_at_once(tmp_path):
+    from aerosafe_daq.orchestrator import RunAborted
+
+    with pytest.raises(RunAborted):
+        _node_gone_run(tmp_path, for_s=1e9, node_wait_s=600.0, ctrl_c_after_s=3.0)
+    # the question came at the Ctrl-C, 3 s into the wait, not after node_wait's 600 s
+    events = Session(tmp_path / "s").events
+    waited = events[events.kind.isin(["paused", "pause answer"])].time.diff().iloc[-1]
+    assert waited.total_seconds() < 5.0
