@@ -37,9 +37,7 @@ Around the broker, what the multi-host test and ``benchmarks/bench_remote.py`` s
 
 from __future__ import annotations
 
-import base64
 import contextlib
-import hashlib
 import os
 import shutil
 import signal
@@ -216,15 +214,11 @@ class Broker:
     def _write_passwords(self) -> None:
         assert self.password_path is not None and self.users is not None
         self.password_path.unlink(missing_ok=True)
-        tool = shutil.which("mosquitto_passwd")
-        if tool is None:  # the same format mosquitto_passwd writes: PBKDF2-SHA512, 101 rounds
-            self.password_path.write_text("".join(
-                f"{user}:{hash_password(password)}\n" for user, password in self.users.items()))
-        else:
-            for user, password in self.users.items():
-                create = [] if self.password_path.exists() else ["-c"]
-                subprocess.run([tool, "-b", *create, str(self.password_path), user, password],
-                               check=True, capture_output=True)
+        tool = shutil.which("mosquitto_passwd")  # in the Debian package with the broker
+        for user, password in self.users.items():
+            create = [] if self.password_path.exists() else ["-c"]
+            subprocess.run([tool or "mosquitto_passwd", "-b", *create, str(self.password_path),
+                            user, password], check=True, capture_output=True)
         self.password_path.chmod(0o600)
 
     def _write_certificates(self) -> tuple[Path, Path, Path]:
@@ -257,14 +251,6 @@ def openssl(args: list) -> None:
     done = subprocess.run(["openssl", *map(str, args)], capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"openssl {args[0]} failed:\n{done.stderr}")
-
-
-def hash_password(password: str, *, iterations: int = 101) -> str:
-    """A mosquitto 2.0 password-file hash (``$7$``: PBKDF2-SHA512), as mosquitto_passwd makes."""
-    salt = os.urandom(12)
-    digest = hashlib.pbkdf2_hmac("sha512", password.encode(), salt, iterations)
-    return (f"$7${iterations}${base64.b64encode(salt).decode()}"
-            f"${base64.b64encode(digest).decode()}")
 
 
 # ---- around the broker -------------------------------------------------------------------------

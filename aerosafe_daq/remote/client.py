@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import logging
 import threading
 import time
 import uuid
@@ -37,6 +38,7 @@ from ..devices.base import (
 )
 from . import wire
 
+log = logging.getLogger(__name__)
 PROBES = 8
 REPROBE_S = 30.0
 CONNECT_TIMEOUT_S = 10.0
@@ -122,8 +124,6 @@ class NodeLink:
         self._streams: dict[tuple[str, str], _Stream] = {}
         self._pending: dict[str, _Pending] = {}
         self._ids = itertools.count(1)
-        self._connected = threading.Event()
-        self._refused: str | None = None
         self._was_connected = False
         self._status_topic = wire.engine_topic(self.engine_id)
         self.client = wire.new_client(config, f"aerosafe-{self.engine_id}",
@@ -135,17 +135,10 @@ class NodeLink:
         self.client.on_disconnect = self._on_disconnect
         self.client.on_message = self._on_message
         try:
-            # at once, so a refused or unknown host is said now; reconnects are the loop's
-            self.client.connect(config.host, config.port, keepalive=config.keepalive_s)
-        except (OSError, ValueError) as exc:
-            raise wire.connect_error(config, exc) from None
-        self.client.loop_start()
-        if not self._connected.wait(CONNECT_TIMEOUT_S) or self._refused:
-            self.client.disconnect()  # else paho goes on retrying a refused login
-            self.client.loop_stop()
+            wire.connect(self.client, config, CONNECT_TIMEOUT_S)
+        except DeviceError:
             self.closed = True
-            raise wire.connect_error(config, self._refused or
-                                     f"no connection within {CONNECT_TIMEOUT_S:g} s")
+            raise
         self._prober = threading.Thread(target=self._reprobe, daemon=True,
                                         name="node-link-clock")
         self._prober.start()
@@ -171,11 +164,6 @@ class NodeLink:
 
     # ---- the connection ------------------------------------------------------------------------
     def _on_connect(self, client, userdata, flags, reason_code, properties) -> None:
-        if reason_code.is_failure:
-            self._refused = str(reason_code)
-            self._connected.set()
-            return
-        wire.no_delay(client)
         client.subscribe([(wire.node_topic("+", "status"), wire.QOS),
                           (wire.node_topic("+", "pm", "+"), wire.QOS),
                           (wire.node_topic("+", "event"), wire.QOS),
@@ -184,7 +172,6 @@ class NodeLink:
         if self._was_connected:
             self._tell("broker", "back", self.config.url)
         self._was_connected = True
-        self._connected.set()
 
     def _on_disconnect(self, client, userdata, flags, reason_code, properties) -> None:
         if self.closed:
@@ -197,8 +184,10 @@ class NodeLink:
 
     def _tell(self, source: str, kind: str, value: Any, host_ns: int | None = None) -> None:
         for listener in list(self.listeners):
-            with contextlib.suppress(Exception):
+            try:
                 listener(source, kind, value, host_ns)
+            except Exception as exc:  # a listener (the recorder) must not stop the network
+                log.warning("node link: a listener failed on %s %s: %s", source, kind, exc)
 
     # ---- messages ------------------------------------------------------------------------------
     def _on_message(self, client, userdata, message) -> None:

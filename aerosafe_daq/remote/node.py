@@ -84,7 +84,6 @@ class NodeServer:
         self._kept: dict[str, deque[tuple[int, bytes]]] = {
             role: deque(maxlen=keep) for role, kind in self.kinds.items() if kind == "sensor"}
         self._lock = threading.Lock()
-        self._connected = threading.Event()
         self._lost_since: float | None = time.monotonic()
         self._relays_on: dict[str, str] = {}
         """Relay role -> the engine that switched it on."""
@@ -108,25 +107,13 @@ class NodeServer:
         limits = silent_limits or {}
         self._acq = Acquisition(sensors, self.clock, threaded=True, silent_limits=limits,
                                 on_sample=self._publish_sample, on_error=self._sensor_error)
-        self._refused: str | None = None
         self._serving = False
         """Set once the name is checked: from then on each (re)connect says ``online``."""
 
     # ---- lifecycle ---------------------------------------------------------------------------
     def start(self, timeout_s: float = 10.0) -> None:
         """Connect (waiting up to ``timeout_s`` for the broker), then serve in the background."""
-        try:
-            # at once, so a refused or unknown host is said now; reconnects are the loop's
-            self.client.connect(self.config.host, self.config.port,
-                                keepalive=self.config.keepalive_s)
-        except (OSError, ValueError) as exc:
-            raise wire.connect_error(self.config, exc) from None
-        self.client.loop_start()
-        if not self._connected.wait(timeout_s) or self._refused:
-            self.client.disconnect()  # else paho goes on retrying a refused login
-            self.client.loop_stop()
-            raise wire.connect_error(self.config, self._refused or
-                                     f"no connection within {timeout_s:g} s")
+        wire.connect(self.client, self.config, timeout_s)
         other = self._namesake()
         if other is not None:
             self.client.disconnect()
@@ -148,7 +135,7 @@ class NodeServer:
             info = self.client.publish(self._status_topic,
                                        wire.encode(self._status("offline", reason="stopped")),
                                        qos=wire.QOS, retain=True)
-            if self._connected.is_set():
+            if self.client.is_connected():
                 info.wait_for_publish(timeout=2.0)
         self.client.disconnect()
         self.client.loop_stop()
@@ -172,19 +159,12 @@ class NodeServer:
                             for role, kind in self.kinds.items()}}
 
     def _on_connect(self, client, userdata, flags, reason_code, properties) -> None:
-        if reason_code.is_failure:
-            self._refused = str(reason_code)
-            self._connected.set()
-            return
-        wire.no_delay(client)
-        if self._serving:  # a reconnect; the first connect serves once the name is checked
-            self._serve(client)
         with self._lock:
             lost, self._lost_since = self._lost_since, None
-        if self._connected.is_set():
+        if self._serving:  # a reconnect; the first connect serves once the name is checked
+            self._serve(client)
             self.log(f"node {self.name}: broker {self.config.url} back after "
                      f"{time.monotonic() - lost:.1f} s" if lost else f"node {self.name}: back")
-        self._connected.set()
 
     def _serve(self, client) -> None:
         client.subscribe([(wire.node_topic(self.name, "cmd"), wire.QOS),

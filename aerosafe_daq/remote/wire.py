@@ -15,6 +15,7 @@ import os
 import re
 import socket
 import ssl
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -174,6 +175,39 @@ def no_delay(client: Any) -> None:
     sock = client.socket()
     with contextlib.suppress(OSError, AttributeError):
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
+def connect(client: Any, config: BrokerConfig, timeout_s: float) -> None:
+    """Connect ``client`` and start its network loop; return once the broker accepted it.
+
+    The connection is tried at once, so a refused port or an unknown host is said now; a
+    refused login or no answer in ``timeout_s`` stops the client (else paho goes on retrying a
+    refused login) and is the one-line :func:`connect_error`. The client's own ``on_connect``
+    is called for each accepted connection, reconnects included, after :func:`no_delay`."""
+    accepted, refused = threading.Event(), []
+    on_connect = client.on_connect
+
+    def accepting(client_, userdata, flags, reason_code, properties) -> None:
+        if reason_code.is_failure:  # the first time, said below; later, paho tries again
+            refused.append(str(reason_code))
+            accepted.set()
+            return
+        no_delay(client_)
+        if on_connect is not None:
+            on_connect(client_, userdata, flags, reason_code, properties)
+        accepted.set()
+
+    client.on_connect = accepting
+    try:
+        client.connect(config.host, config.port, keepalive=config.keepalive_s)
+    except (OSError, ValueError) as exc:
+        raise connect_error(config, exc) from None
+    client.loop_start()
+    if not accepted.wait(timeout_s) or refused:
+        client.disconnect()
+        client.loop_stop()
+        raise connect_error(config, refused[0] if refused else
+                            f"no connection within {timeout_s:g} s")
 
 
 def connect_error(config: BrokerConfig, reason: Any) -> DeviceNotConnectedError:
