@@ -155,7 +155,13 @@ def context_for(profile: Any, testbed: Any, seed: int = 0, *,
 
         if testbed is None:
             raise DeviceError("sim devices need a testbed to simulate (none was given)")
-        world = World(testbed, clock=clock, seed=seed)
+        calibrations = sorted({e.calibration for e in entries
+                               if getattr(e, "calibration", None)})
+        if len(calibrations) > 1:
+            raise DeviceError(f"the profile's sim entries name {len(calibrations)} "
+                              f"calibrations ({', '.join(calibrations)}); one twin takes one")
+        world = World.for_testbed(testbed, clock=clock, seed=seed,
+                                  calibration=calibrations[0] if calibrations else None)
     context = DeviceContext(clock=clock, world=world)
     context.broker = getattr(profile, "broker", None)
     return context

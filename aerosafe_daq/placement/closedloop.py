@@ -150,7 +150,8 @@ def simulate(testbed: Testbed, situation: Situation, path: Path, settings: SimSe
     from ..sim.world import RELAYS, World
 
     trial = trial_of(testbed, situation, path[0][1], settings)
-    world = World(testbed, resolution_m=settings.resolution_m, seed=settings.world_seed)
+    world = World.for_testbed(testbed, resolution_m=settings.resolution_m,
+                              seed=settings.world_seed)
     if world.layout != trial.layout:
         world.set_layout(trial.layout)
     world.place("cougher", trial.cough_cell, trial.orientation)

@@ -32,8 +32,35 @@ def load_testbed(path: str | Path, name: str | None = None) -> Testbed:
     testbed, problems = validate(Testbed, source)
     if testbed is not None:
         problems += check_testbed(testbed, source)
+        testbed, more = _resolve_sim_files(testbed, Path(path).parent, source)
+        problems += more
     _raise(problems)
     return testbed
+
+
+def _resolve_sim_files(testbed: Testbed, folder: Path, source: Source
+                       ) -> tuple[Testbed, list[Problem]]:
+    """The testbed's aerosol and calibration files made absolute and checked."""
+    from ..sim.aerosol import AerosolError, load_aerosol, shipped_aerosols
+    from ..sim.twin import CalibrationError, load_calibration
+
+    problems: list[Problem] = []
+    update: dict[str, str] = {}
+    if testbed.aerosol not in shipped_aerosols():
+        update["aerosol"] = str((folder / testbed.aerosol).resolve())
+    if testbed.calibration is not None:
+        update["calibration"] = str((folder / testbed.calibration).resolve())
+    resolved = testbed.model_copy(update=update)
+    try:
+        load_aerosol(resolved.aerosol)
+    except AerosolError as exc:
+        problems.append(source.problem(("aerosol",), str(exc)))
+    if resolved.calibration is not None:
+        try:
+            load_calibration(resolved.calibration)
+        except CalibrationError as exc:
+            problems.append(source.problem(("calibration",), str(exc)))
+    return resolved, problems
 
 
 def load_profile(path: str | Path, testbed: Testbed | None = None,
@@ -42,8 +69,23 @@ def load_profile(path: str | Path, testbed: Testbed | None = None,
     profile, problems = validate(DeviceProfile, source)
     if profile is not None:
         problems += check_profile(profile, source, testbed)
+        for entry in _entries(profile):
+            if getattr(entry, "calibration", None):  # relative to the profile, as all paths
+                entry.calibration = str((Path(path).parent / entry.calibration).resolve())
     _raise(problems)
     return profile
+
+
+def _entries(model: BaseModel):
+    """Every model nested in ``model`` (a profile's device entries among them)."""
+    for name in type(model).model_fields:
+        value = getattr(model, name)
+        values = value.values() if isinstance(value, dict) else (
+            value if isinstance(value, list) else [value])
+        for item in values:
+            if isinstance(item, BaseModel):
+                yield item
+                yield from _entries(item)
 
 
 def load_protocol(path: str | Path, devices: str | Path | None = None) -> Plan:
@@ -69,6 +111,17 @@ def load_protocol(path: str | Path, devices: str | Path | None = None) -> Plan:
         _raise(problems)
         raise AssertionError("unreachable: a file failed to load without a problem")
     problems += _check_roles(profile, testbed, source)
+    if protocol.aerosol is not None:
+        from ..sim.aerosol import AerosolError, load_aerosol
+
+        name = protocol.aerosol
+        if name.endswith((".yaml", ".yml")):
+            name = str((path.parent / name).resolve())
+        try:
+            load_aerosol(name)
+            testbed = testbed.model_copy(update={"aerosol": name})
+        except AerosolError as exc:
+            problems.append(source.problem(("aerosol",), str(exc)))
     problems += check_all_cell(protocol, source)
     expander = Expander(protocol, source, testbed, profile)
     steps = expander.run(entries)

@@ -200,5 +200,8 @@ class Protocol(Model):
     devices: str
     """Path of the device profile, relative to this file."""
     seed: int = 0
+    aerosol: str | None = None
+    """What the simulated cough releases in this protocol's runs (``fog``, ``salt``,
+    ``respiratory``); the testbed's ``aerosol`` when unset. Real devices ignore it."""
     defaults: TrialSpec = TrialSpec()
     trials: Annotated[list[Entry], Field(min_length=1)]

@@ -69,6 +69,8 @@ class SensorSettings(Model):
 
 class SimSensor(SensorSettings):
     driver: Literal["sim"]
+    calibration: str | None = None
+    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
 
 
 class Sps30Uart(SensorSettings):
@@ -92,6 +94,8 @@ class RelaySettings(Model):
 
 class SimRelay(RelaySettings):
     driver: Literal["sim"]
+    calibration: str | None = None
+    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
 
 
 class LcusRelay(RelaySettings):
@@ -111,6 +115,8 @@ class GpioRelay(RelaySettings):
 
 class SimRover(Model):
     driver: Literal["sim"]
+    calibration: str | None = None
+    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
     speed: Speed = DEFAULT_ROVER_SPEED
 
 
@@ -144,6 +150,8 @@ class PurifierSettings(Model):
 
 class SimPurifier(PurifierSettings):
     driver: Literal["sim"]
+    calibration: str | None = None
+    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
 
 
 class VesyncPurifier(PurifierSettings):
@@ -175,10 +183,14 @@ class ManualAc(Model):
 
 class SimAc(Model):
     driver: Literal["sim"]
+    calibration: str | None = None
+    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
 
 
 class SimMicrophone(Model):
     driver: Literal["sim"]
+    calibration: str | None = None
+    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
 
 
 class SoundDeviceMicrophone(Model):

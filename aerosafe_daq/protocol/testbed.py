@@ -109,6 +109,12 @@ class Testbed(Model):
     accessible: Literal["all"] | list[Cell] = "all"
     agents: dict[Literal["cougher", "purifier"], Agent] = {}
     microphone: MicArray | None = None
+    aerosol: str = "fog"
+    """What the simulated cough releases: ``fog``, ``salt``, ``respiratory`` or a YAML file
+    describing an aerosol (relative to this file)."""
+    calibration: str | None = None
+    """A twin calibration (``aerosafe sim calibrate``) the simulated testbed takes, relative
+    to this file."""
 
     # ---- geometry -------------------------------------------------------------------------
     @property

@@ -1,110 +1,237 @@
-"""Aerosol in the SPS30's five size bins, and how each bin is lost over time.
+"""Aerosols as data: size distribution, volatility, losses and what an SPS30 reports of them.
+
+The shipped aerosols live in ``aerosols.yaml`` beside this module (``fog``, ``salt``,
+``respiratory``); :func:`load_aerosol` takes one of those names or the path of a YAML file
+of the same shape, so a lab can describe its own.
+
+Each aerosol is lognormal in size (count median diameter ``cmd_um``, geometric standard
+deviation ``gsd``) and is followed as ``SECTIONS`` size sections between 0.3 and 10 um (what
+the SPS30 counts). A particle is a volatile share ``volatile_fraction`` of its mass and a
+residue that stays. The volatile share evaporates with a time constant that grows as the
+square of the particle's diameter (the d-squared law of droplet evaporation):
+``tau(d) = evaporation_s * (d / 1 um)^2``, so a 0.5 um droplet loses it four times faster than
+a 1 um one. As a particle shrinks it moves to a smaller SPS30 bin, and below 0.3 um the sensor
+no longer sees it. Deposition is a first-order rate that depends on the particle's current
+diameter (indoor values of REFERENCE section 7, interpolated between the SPS30's bins).
+
+Sinks that depend on place (a purifier's filter, exhaust, leakage) are in the transport; the
+SPS30's response (``sps30_response``: reported over true, per bin) is applied where the
+sensors read the air.
 
 Bins (um): 0.3-0.5, 0.5-1.0, 1.0-2.5, 2.5-4.0, 4.0-10; the sensor's outputs are cumulative
-sums of these (REFERENCE section 1). Particles are lognormal in size; each bin carries the
-mean mass of its particles, so number and mass outputs stay consistent.
-
-Losses that are the same everywhere in the room are applied per bin in closed form:
-deposition (a first-order rate per bin, indoor values of REFERENCE section 7) and, for fog,
-evaporation. Fog from a fog machine evaporates in two stages: most of the fresh mass in the
-first tens of seconds, the rest slowly (about 75 /h apparent, fitted from 60 s after the peak
-in a real office). The two-stage model is fitted to those measurements: a volatile fraction
-``volatile_fraction`` with time constant ``evaporation_s`` and a residue lost at
-``residue_loss_per_s``.
+sums of these (REFERENCE section 1).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cache
 from math import erf, log, pi, sqrt
+from pathlib import Path
 
 import numpy as np
+
+from ..errors import AerosafeError
 
 EDGES_UM = (0.3, 0.5, 1.0, 2.5, 4.0, 10.0)
 N_BINS = len(EDGES_UM) - 1
 PER_HOUR = 1 / 3600.0
+SECTIONS = 60
+"""Size sections between 0.3 and 10 um a release is followed in (12 per SPS30 bin)."""
+_SECTION_EDGES = np.geomspace(EDGES_UM[0], EDGES_UM[-1], SECTIONS + 1)
+_SECTION_D = np.sqrt(_SECTION_EDGES[:-1] * _SECTION_EDGES[1:])
+_BIN_MID_UM = np.sqrt(np.array(EDGES_UM[:-1]) * np.array(EDGES_UM[1:]))
+SHIPPED = Path(__file__).with_name("aerosols.yaml")
+
+
+class AerosolError(AerosafeError, ValueError):
+    """An aerosol name or file that cannot be used."""
 
 
 def _cdf(d_um: float, cmd_um: float, gsd: float) -> float:
     return 0.5 * (1 + erf(log(d_um / cmd_um) / (sqrt(2) * log(gsd))))
 
 
+def _bin_of(d_um: np.ndarray) -> np.ndarray:
+    """SPS30 bin index of each diameter; -1 below 0.3 um (unseen), N_BINS - 1 at the top."""
+    index = np.searchsorted(EDGES_UM, d_um, side="right") - 1
+    return np.where(d_um < EDGES_UM[0], -1, np.minimum(index, N_BINS - 1))
+
+
 @dataclass(frozen=True)
 class Aerosol:
-    """A particle population: lognormal size, density, and uniform losses per bin."""
+    """A particle population: lognormal size, density, volatility, losses, SPS30 response."""
 
     name: str
     cmd_um: float
-    """Count median diameter."""
+    """Count median diameter at release."""
     gsd: float
     density_g_cm3: float
     deposition_per_s: tuple[float, ...]
+    """First-order deposition in still air for particles of each SPS30 bin's size."""
     volatile_fraction: float = 0.0
-    evaporation_s: float = 1.0
-    residue_loss_per_s: float = 0.0
+    """Share of a fresh particle's mass that evaporates."""
+    evaporation_s: float = 60.0
+    """Time constant of that evaporation for a 1 um particle (grows as d squared)."""
+    sps30_response: tuple[float, ...] = (1.0,) * N_BINS
+    """What an SPS30 reports of each bin's true number and mass (optical response)."""
+    description: str = ""
     number_fraction: np.ndarray = field(init=False, repr=False, compare=False)
-    """Share of the particles between 0.3 and 10 um that falls in each bin."""
+    """Share of the particles between 0.3 and 10 um that falls in each size section."""
     particle_mass_ug: np.ndarray = field(init=False, repr=False, compare=False)
-    """Mean mass of one particle of each bin."""
-    particle_diameter_um: np.ndarray = field(init=False, repr=False, compare=False)
-    """Mean diameter of the particles of each bin."""
+    """Mass of one fresh particle of each section."""
 
     def __post_init__(self) -> None:
-        fractions, masses, diameters = [], [], []
-        for lo, hi in zip(EDGES_UM[:-1], EDGES_UM[1:], strict=True):
-            d = np.geomspace(lo, hi, 201)
-            mid = np.sqrt(d[:-1] * d[1:])
-            weight = np.diff([_cdf(x, self.cmd_um, self.gsd) for x in d])
-            share = weight.sum()
-            fractions.append(share)
-            w = weight / share if share > 0 else np.full_like(mid, 1 / len(mid))
-            volume_cm3 = pi / 6 * (mid * 1e-4) ** 3
-            masses.append(float((w * volume_cm3).sum() * self.density_g_cm3 * 1e6))
-            diameters.append(float((w * mid).sum()))
-        total = sum(fractions)
-        object.__setattr__(self, "number_fraction", np.array(fractions) / total)
-        object.__setattr__(self, "particle_mass_ug", np.array(masses))
-        object.__setattr__(self, "particle_diameter_um", np.array(diameters))
+        if not (0.01 < self.cmd_um < 20 and 1.0 < self.gsd < 4 and self.density_g_cm3 > 0):
+            raise AerosolError(f"aerosol {self.name!r}: cmd_um, gsd or density out of range")
+        if not 0 <= self.volatile_fraction < 1:
+            raise AerosolError(f"aerosol {self.name!r}: volatile_fraction must be in [0, 1)")
+        for key in ("deposition_per_s", "sps30_response"):
+            if len(getattr(self, key)) != N_BINS:
+                raise AerosolError(f"aerosol {self.name!r}: {key} needs {N_BINS} values")
+        weight = np.diff([_cdf(x, self.cmd_um, self.gsd) for x in _SECTION_EDGES])
+        if weight.sum() <= 0:
+            raise AerosolError(f"aerosol {self.name!r}: no particles between 0.3 and 10 um")
+        object.__setattr__(self, "number_fraction", weight / weight.sum())
+        volume_cm3 = pi / 6 * (_SECTION_D * 1e-4) ** 3
+        object.__setattr__(self, "particle_mass_ug", volume_cm3 * self.density_g_cm3 * 1e6)
 
     @property
     def mean_particle_mass_ug(self) -> float:
         return float(self.number_fraction @ self.particle_mass_ug)
 
-    def numbers_for_mass(self, mass_ug: float) -> np.ndarray:
-        """Particles in each bin that make up ``mass_ug`` of this aerosol (0.3-10 um)."""
-        return self.number_fraction * (mass_ug / self.mean_particle_mass_ug)
+    def count_for_mass(self, mass_ug: float) -> float:
+        """Particles (0.3-10 um at release) that make up ``mass_ug`` of fresh aerosol."""
+        return mass_ug / self.mean_particle_mass_ug
 
-    def survival(self, age_s: float | np.ndarray) -> np.ndarray:
-        """Fraction of each bin still airborne after ``age_s`` from uniform losses alone.
+    def with_changes(self, **changes) -> Aerosol:
+        values = {k: getattr(self, k) for k in ("name", "cmd_um", "gsd", "density_g_cm3",
+                                                 "deposition_per_s", "volatile_fraction",
+                                                 "evaporation_s", "sps30_response",
+                                                 "description")}
+        values.update(changes)
+        return Aerosol(**values)
 
-        Shape ``(..., N_BINS)``; sinks that depend on place (purifier, exhaust, leakage)
-        are in the transport, not here.
+    def evaporated_by_s(self) -> float:
+        """Age by which the volatile share of every particle up to 2.5 um has gone (to a
+        thousandth): from then on only deposition and the sinks change a release."""
+        if self.volatile_fraction == 0:
+            return 0.0
+        return float(self.evaporation_s * 2.5**2 * np.log(1000.0))
+
+    def sections(self, age_s: float, deposition_scale: float = 1.0,
+                 numbers: np.ndarray | None = None, exposure_s: float | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Per size section: the airborne particles of one release (``numbers`` at release,
+        default one particle spread as :attr:`number_fraction`) and their diameters, after
+        ``age_s`` (``inf``: evaporated) with a deposition exposure of ``exposure_s``
+        (seconds at the still-air rate; default ``deposition_scale * age_s``)."""
+        left = 1.0 - self.volatile_fraction
+        if self.volatile_fraction > 0 and np.isfinite(age_s):
+            left = left + self.volatile_fraction * np.exp(
+                -age_s / (self.evaporation_s * _SECTION_D**2))
+        d = _SECTION_D * np.cbrt(np.broadcast_to(left, (SECTIONS,)))
+        rate = np.interp(np.log(d), np.log(_BIN_MID_UM), np.asarray(self.deposition_per_s))
+        exposure = deposition_scale * age_s if exposure_s is None else exposure_s
+        start = self.number_fraction if numbers is None else numbers
+        return start * np.exp(-rate * exposure), d
+
+    def per_particle(self, age_s: float, deposition_scale: float = 1.0,
+                     numbers: np.ndarray | None = None, exposure_s: float | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What one released particle has become after ``age_s``, in the SPS30's bins.
+
+        Returns the expected number, mass (ug) and diameter sum (um) per bin, each of shape
+        ``(N_BINS,)``, with evaporation (particles shrink, change bin, drop below 0.3 um)
+        and deposition (at the current size, ``deposition_scale`` times the still-air rate).
+        True values: the SPS30's response is applied by the sensor. ``numbers``,
+        ``exposure_s`` and an infinite age: see :meth:`sections`.
         """
-        age = np.asarray(age_s, dtype=float)[..., None]
-        evaporating = (self.volatile_fraction * np.exp(-age / self.evaporation_s)
-                       + (1 - self.volatile_fraction) * np.exp(-age * self.residue_loss_per_s))
-        return evaporating * np.exp(-age * np.asarray(self.deposition_per_s))
+        airborne, d = self.sections(age_s, deposition_scale, numbers, exposure_s)
+        mass_share = (d / _SECTION_D) ** 3
+        which = _bin_of(d)
+        seen = which >= 0
+        bins = which[seen]
+        n = airborne[seen]
+        return (np.bincount(bins, n, N_BINS),
+                np.bincount(bins, n * (self.particle_mass_ug * mass_share)[seen], N_BINS),
+                np.bincount(bins, n * d[seen], N_BINS))
+
 
 
 def _rates(*per_hour: float) -> tuple[float, ...]:
     return tuple(r * PER_HOUR for r in per_hour)
 
 
-FOG = Aerosol(
-    "fog", cmd_um=0.9, gsd=1.7, density_g_cm3=1.05,
-    deposition_per_s=_rates(0.3, 0.4, 1.0, 1.5, 4.0),
-    volatile_fraction=0.8, evaporation_s=15.0, residue_loss_per_s=72 * PER_HOUR)
-"""Fog-machine aerosol, the cough emulator's."""
+def _from_mapping(name: str, data: dict, where: str) -> Aerosol:
+    known = {"cmd_um", "gsd", "density_g_cm3", "deposition_per_h", "volatile_fraction",
+             "evaporation_s", "sps30_response", "description"}
+    unknown = set(data) - known
+    if unknown:
+        raise AerosolError(f"{where}: aerosol {name!r}: unknown key "
+                           f"{sorted(unknown)[0]!r} (known: {', '.join(sorted(known))})")
+    try:
+        return Aerosol(
+            name=name, cmd_um=float(data["cmd_um"]), gsd=float(data["gsd"]),
+            density_g_cm3=float(data["density_g_cm3"]),
+            deposition_per_s=_rates(*map(float, data["deposition_per_h"])),
+            volatile_fraction=float(data.get("volatile_fraction", 0.0)),
+            evaporation_s=float(data.get("evaporation_s", 60.0)),
+            sps30_response=tuple(map(float, data.get("sps30_response", (1.0,) * N_BINS))),
+            description=str(data.get("description", "")))
+    except KeyError as missing:
+        raise AerosolError(f"{where}: aerosol {name!r}: missing key {missing}") from None
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, AerosolError):
+            raise
+        raise AerosolError(f"{where}: aerosol {name!r}: {exc}") from None
 
-SALT = Aerosol("salt", cmd_um=0.7, gsd=1.8, density_g_cm3=2.16,
-               deposition_per_s=_rates(0.2, 0.4, 0.9, 1.5, 4.0))
-"""A dry, non-volatile test aerosol (nebulised salt)."""
+
+@cache
+def _read(path: Path) -> dict[str, Aerosol]:
+    from ruamel.yaml import YAML, YAMLError
+
+    try:
+        data = YAML(typ="safe").load(path.read_text())
+    except OSError as exc:
+        raise AerosolError(f"{path}: cannot read ({exc.strerror})") from None
+    except YAMLError as exc:
+        raise AerosolError(f"{path}: not YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict) or not data:
+        raise AerosolError(f"{path}: expected a mapping of aerosol names to their properties")
+    return {str(name): _from_mapping(str(name), spec or {}, str(path))
+            for name, spec in data.items()}
+
+
+def shipped_aerosols() -> dict[str, Aerosol]:
+    return _read(SHIPPED)
+
+
+def load_aerosol(name_or_path: str | Path) -> Aerosol:
+    """A shipped aerosol by name (``fog``, ``salt``, ``respiratory``) or the only (or first)
+    aerosol of a YAML file."""
+    shipped = shipped_aerosols()
+    if isinstance(name_or_path, str) and name_or_path in shipped:
+        return shipped[name_or_path]
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml"):
+        if not path.exists():
+            raise AerosolError(f"aerosol file {path}: no such file")
+        return next(iter(_read(path.resolve()).values()))
+    raise AerosolError(f"unknown aerosol {str(name_or_path)!r}: one of "
+                       f"{', '.join(shipped)}, or a .yaml file describing one")
+
+
+FOG = shipped_aerosols()["fog"]
+"""Fog-machine aerosol, the cough emulator's."""
+SALT = shipped_aerosols()["salt"]
+"""A dry, non-volatile test aerosol (nebulised salt), the CADR test's."""
+RESPIRATORY = shipped_aerosols()["respiratory"]
+"""Dried respiratory droplet nuclei: what carries an infection."""
 
 BACKGROUND = Aerosol("background", cmd_um=0.45, gsd=1.9, density_g_cm3=1.6,
                      deposition_per_s=_rates(0, 0, 0, 0, 0))
 """Ambient particles, held constant by exchange with the rest of the building."""
-
-AEROSOLS = {a.name: a for a in (FOG, SALT)}
 
 
 FIELDS = ("pm1_0", "pm2_5", "pm4_0", "pm10", "nc0_5", "nc1_0", "nc2_5", "nc4_0", "nc10",

@@ -4,13 +4,15 @@
 - The purifier (a Levoit Core-style tower): draws air in all round its base, blows it
   straight up from the top. Its air flow is its CADR over its filter's single-pass
   efficiency (HEPA: ``PURIFIER_EFFICIENCY``), so what it removes is exactly its CADR.
-- The cough: the emulator's puff, a cone of aerosol along the cougher's heading from its
-  mouth out to the distance the puff's momentum carries it.
+- The cough: the emulator's puff, a turbulent cloud that its momentum carries along the
+  cougher's heading, slowing and entraining room air as it goes, until it is no faster than
+  the room's own turbulence (:class:`PuffTrack`); from then on the room's air moves it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import pi, sqrt
 
 import numpy as np
 
@@ -24,8 +26,12 @@ PURIFIER_OUTLET_M2 = 0.03
 
 MOUTH_AREA_M2 = 3.8e-4        # the paper's emulator: 3.8 cm2
 MOUTH_AHEAD_M = 0.15          # the mannequin's face, forward of the rover's centre
-COUGH_SPREAD_DEG = 12.0       # half of the ~24 degree jet spread
-REFERENCE_COUGH = (0.002, 7.0, 2.0)  # 2 L at 7 m/s reaches about 2 m (REFERENCE section 7)
+REFERENCE_COUGH = (0.0021, 2.6e-3 / MOUTH_AREA_M2, 2.5)
+"""The paper's mannequin: 1.8-2.4 L at 2.6 L/s through 3.8 cm2 reaches 2.5 m (REFERENCE 7)."""
+REFERENCE_AMBIENT_M_PER_S = 0.03
+"""Room turbulence of that reach: still indoor air (the twin's default natural mixing)."""
+PUFF_GROWTH = 0.25            # puff radius over distance travelled (entrainment)
+PUFF_MAX_S = 60.0
 
 
 def _box(centre: np.ndarray, half: np.ndarray, testbed: Testbed) -> Box:
@@ -83,12 +89,102 @@ class Puff:
         return self.volume_m3 / max(self.duration_s, 1e-3) / MOUTH_AREA_M2
 
     @property
-    def reach_m(self) -> float:
-        """How far the puff's momentum carries it: a puff's penetration grows as the fourth
-        root of its momentum, scaled to about 2 m for the reference cough."""
-        v0, u0, reach0 = REFERENCE_COUGH
-        momentum = self.volume_m3 * self.exit_speed_m_per_s
-        return reach0 * (momentum / (v0 * u0)) ** 0.25
+    def impulse_m4_per_s(self) -> float:
+        """Kinematic impulse (momentum over air density) the valve gave the puff."""
+        return self.volume_m3 * self.exit_speed_m_per_s
+
+    def reach_m(self, ambient_m_per_s: float = REFERENCE_AMBIENT_M_PER_S,
+                reach_scale: float = 1.0) -> float:
+        """How far the puff travels before it is no faster than the room's turbulence: a
+        turbulent puff penetrates as ``s = C (I (t + t0))^(1/4) - C (I t0)^(1/4)`` (Richards
+        1965; ``t0`` gives it the exit speed at the mouth), so it slows as ``t^(-3/4)``."""
+        return _reach(PUFF_COEFFICIENT * reach_scale, self.impulse_m4_per_s,
+                      self.exit_speed_m_per_s, ambient_m_per_s)
+
+
+def _reach(c: float, impulse: float, exit_speed: float, ambient: float) -> float:
+    k = c * impulse**0.25
+    t0 = (k / 4 / exit_speed) ** (4 / 3)
+    stop = max((k / 4 / ambient) ** (4 / 3), t0)  # t + t0 where the speed is the ambient's
+    return k * (stop**0.25 - t0**0.25)
+
+
+def _puff_coefficient() -> float:
+    """``C`` that carries the paper's mannequin cough its 2.5 m in still air."""
+    from scipy.optimize import brentq
+
+    volume, speed, reach = REFERENCE_COUGH
+    return brentq(lambda c: _reach(c, volume * speed, speed, REFERENCE_AMBIENT_M_PER_S)
+                  - reach, 0.5, 20.0, xtol=1e-10)
+
+
+PUFF_COEFFICIENT = _puff_coefficient()
+
+
+@dataclass
+class PuffTrack:
+    """A cough's puff while its own momentum carries it: a Gaussian cloud whose centre
+    travels along the heading as ``s = C (I (t + t0))^(1/4) - C (I t0)^(1/4)`` (``t0`` makes
+    its first speed the exit speed), drifts with the room's air, and grows by entrainment
+    (radius ``r_mouth + PUFF_GROWTH s``). It stops when it is no faster than the room's
+    turbulence, or when a wall or furniture is ahead; then the flow carries it."""
+
+    mouth_m: np.ndarray
+    direction: np.ndarray
+    impulse: float
+    coefficient: float
+    exit_speed: float
+    centre_m: np.ndarray = None
+    age_s: float = 0.0
+    travelled_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.centre_m = np.array(self.mouth_m, float)
+        c4 = self.coefficient * self.impulse ** 0.25 / 4
+        self.t0 = (c4 / max(self.exit_speed, 1e-3)) ** (4 / 3)
+
+    def _along(self, t: float) -> float:
+        c = self.coefficient * self.impulse ** 0.25
+        return c * ((t + self.t0) ** 0.25 - self.t0 ** 0.25)
+
+    def speed(self) -> float:
+        return self.coefficient * self.impulse ** 0.25 / 4 * (self.age_s + self.t0) ** -0.75
+
+    @property
+    def sigma_m(self) -> float:
+        return 0.5 * (sqrt(MOUTH_AREA_M2 / pi) + PUFF_GROWTH * self.travelled_m)
+
+    def advance(self, dt: float, drift_m_per_s: np.ndarray, room: VoxelRoom,
+                stop_m_per_s: float) -> bool:
+        """Move ``dt`` on; False once the puff has stopped travelling (it stays put)."""
+        step = self._along(self.age_s + dt) - self._along(self.age_s)
+        moved = self.centre_m + step * self.direction + dt * np.asarray(drift_m_per_s)
+        ahead = moved + self.sigma_m * self.direction
+        size = np.asarray(room.testbed.room.size_m, float)
+        blocked = (np.any(ahead < 0) or np.any(ahead > size)
+                   or room.solid[room.voxel_of(ahead)])
+        self.age_s += dt
+        if not blocked:
+            self.centre_m = np.clip(moved, 0, size)
+            self.travelled_m += step
+        return (not blocked) and self.speed() > stop_m_per_s and self.age_s < PUFF_MAX_S
+
+    def distribution(self, room: VoxelRoom, centres: np.ndarray) -> np.ndarray:
+        """The cloud over the air voxels, summing to one."""
+        sigma = max(self.sigma_m, 0.5 * float(room.h.min()))
+        r2 = ((centres - self.centre_m) ** 2).sum(axis=1)
+        weight = np.exp(-0.5 * r2 / sigma**2)
+        weight[~room.fluid.ravel()] = 0.0
+        if weight.sum() <= 0:
+            weight[room.nearest_air(self.centre_m)] = 1.0
+        return weight / weight.sum()
+
+
+def start_puff(mouth_m: np.ndarray, heading: str, puff: Puff,
+               reach_scale: float = 1.0) -> PuffTrack:
+    return PuffTrack(np.asarray(mouth_m, float), np.asarray(DIRECTIONS[heading], float),
+                     puff.impulse_m4_per_s, PUFF_COEFFICIENT * reach_scale,
+                     puff.exit_speed_m_per_s)
 
 
 def mouth_position(testbed: Testbed, cell: tuple[int, int], heading: str,
@@ -96,23 +192,3 @@ def mouth_position(testbed: Testbed, cell: tuple[int, int], heading: str,
     """The cougher's mouth: above its cell, ``MOUTH_AHEAD_M`` forward of the centre."""
     x, y = testbed.cell_center_m(cell)
     return np.array([x, y, height_m]) + MOUTH_AHEAD_M * np.asarray(DIRECTIONS[heading])
-
-
-def puff_distribution(room: VoxelRoom, mouth_m: np.ndarray, heading: str,
-                      puff: Puff) -> np.ndarray:
-    """Where the puff's aerosol is when its momentum is spent: a cone along ``heading``
-    from the mouth to ``reach_m``, Gaussian across (about 12 degrees), summing to one over
-    the air voxels."""
-    centres = room.centres()
-    d = np.asarray(DIRECTIONS[heading], float)
-    rel = centres - mouth_m
-    along = rel @ d
-    radial = np.linalg.norm(rel - along[:, None] * d, axis=1)
-    reach = puff.reach_m
-    width = 0.05 + np.tan(np.radians(COUGH_SPREAD_DEG)) * np.clip(along, 0, None)
-    inside = (along >= -0.3 * room.h.min()) & (along <= reach)
-    weight = np.where(inside, np.exp(-0.5 * (radial / width) ** 2) / width**2, 0.0)
-    weight[~room.fluid.ravel()] = 0.0
-    if weight.sum() <= 0:  # mouth against a wall or furniture: it all stays at the mouth
-        weight[room.nearest_air(mouth_m)] = 1.0
-    return weight / weight.sum()

@@ -38,7 +38,14 @@ from scipy.special import ndtr
 from .flow import FlowField, vent_cells
 
 DEFAULT_DIFFUSIVITY = 2e-3
-"""Eddy diffusivity of room air away from jets, m2/s (indoor values span 1e-3 to 1e-2)."""
+"""Small-scale eddy diffusivity of room air away from jets, m2/s (indoor values span 1e-3 to
+1e-2); room-scale eddies are the world's mixing (``World``), jets add their own below."""
+JET_EDDY = 0.03
+"""Eddy diffusivity in a jet: ``JET_EDDY |u| JET_LENGTH_M`` (a round jet's turbulent
+viscosity is about 0.028 of its centre-line speed times its half-width; Pope, ch. 5)."""
+JET_LENGTH_M = 0.3
+MAX_SIGMA_VOXELS = 0.7
+"""The 27-voxel stencil holds a diffusion spread of at most this many voxels per step."""
 
 DROP_BELOW = 1e-6
 FLUSH_BELOW = 1e-30
@@ -53,6 +60,8 @@ class Transport:
     diffusivity_m2_per_s: float
     keep: np.ndarray | None = None
     """Semi-Lagrangian only: share of each voxel's content that no sink takes in a step."""
+    velocity: np.ndarray | None = None
+    """The flow at voxel centres, shape (nx, ny, nz, 3), m/s (what carries a puff)."""
 
     def step(self, m: np.ndarray) -> np.ndarray:
         """Advance voxel contents ``m`` (shape ``(n,)`` or ``(n, k)``) by one step."""
@@ -81,9 +90,10 @@ def build_transport(flow: FlowField, dt_s: float, diffusivity: float = DEFAULT_D
         raise ValueError(f"unknown transport method {method!r} (one of {', '.join(METHODS)})")
     if method == "finite-volume":
         explicit, k = _explicit_step(flow, dt_s, diffusivity)
-        return Transport(_sorted(_power(explicit, k)), dt_s, method, diffusivity)
+        return Transport(_sorted(_power(explicit, k)), dt_s, method, diffusivity,
+                         velocity=flow.centre_velocity())
     matrix, keep = _gather(flow, dt_s, diffusivity)
-    return Transport(_sorted(matrix), dt_s, method, diffusivity, keep)
+    return Transport(_sorted(matrix), dt_s, method, diffusivity, keep, flow.centre_velocity())
 
 
 def _sorted(matrix: sparse.csr_matrix) -> sparse.csr_matrix:
@@ -177,7 +187,10 @@ def _gather(flow: FlowField, dt_s: float,
     n, v = room.n, room.voxel_m3
     cells = np.flatnonzero(room.fluid.ravel())
     departure = _trajectories(flow, cells, -dt_s)
-    sigma = np.sqrt(2 * diffusivity * dt_s) / room.h
+    speed = np.sqrt((flow.centre_velocity() ** 2).sum(-1)).ravel()[cells]
+    local = diffusivity + JET_EDDY * speed * JET_LENGTH_M
+    sigma = np.minimum(np.sqrt(2 * local[:, None] * dt_s) / room.h,
+                       np.maximum(MAX_SIGMA_VOXELS, np.sqrt(2 * diffusivity * dt_s) / room.h))
     src, weights = _spread(departure, sigma, room.shape, room.solid)
     fresh = np.full(n, np.exp(-flow.config.leakage_per_s * dt_s))  # clean air mixes in
     keep = fresh.copy()
@@ -231,7 +244,8 @@ def _sample(velocity: np.ndarray, position: np.ndarray) -> np.ndarray:
 def _spread(arrival: np.ndarray, sigma: np.ndarray, shape: tuple[int, ...],
             solid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The 27 voxels around each point (flat indices) and their weights: the Gaussian's
-    mass over each, air voxels only, summing to one."""
+    mass over each (``sigma``: per point and axis, in voxels), air voxels only, summing to
+    one."""
     m = len(arrival)
     base = np.floor(arrival).astype(int)
     offsets = np.array([-1, 0, 1])
@@ -239,7 +253,7 @@ def _spread(arrival: np.ndarray, sigma: np.ndarray, shape: tuple[int, ...],
     for a in range(3):
         k = base[:, a, None] + offsets
         x = arrival[:, a, None]
-        w = ndtr((k + 1 - x) / sigma[a]) - ndtr((k - x) / sigma[a])
+        w = ndtr((k + 1 - x) / sigma[:, a, None]) - ndtr((k - x) / sigma[:, a, None])
         # a wall reflects: what would land beyond it lands in the voxel against it, so
         # diffusion has no flux through walls and a uniform field stays uniform there
         inside = np.clip(k, 0, shape[a] - 1)

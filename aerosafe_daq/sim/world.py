@@ -6,10 +6,16 @@ first catches up with its clock, one transport step at a time, so devices that s
 clock get the room as it is at that moment.
 
 Each cough's aerosol is a tracer: one column of voxel contents, the share of that puff in
-each voxel, carried by the flow and taken by its sinks. A bin's concentration is the
-tracer times that puff's particles in the bin times what uniform losses (deposition,
-evaporation) have left of the bin since the puff. A new configuration (AC, purifier, layout)
-swaps in its transport step; what is in the air carries over.
+each voxel. While the puff's own momentum carries it, the column is the travelling cloud of
+:class:`~.sources.PuffTrack` (sinks it passes still take their share); then the flow carries
+it and its sinks take it. Room-scale eddies, too large for the grid's diffusion, exchange each
+voxel's air with the room at the eddy turnover rate ``u' / L``, where ``u'`` is the room's
+turbulent velocity: its natural convection and what the jets (AC, purifier outlet) stir up
+from their kinetic energy, ``(jet_mixing * epsilon * L)^(1/3)``. A bin's concentration is the
+tracer times what the puff's particles have become since it left the mouth (evaporation,
+deposition at the room's turbulence; :meth:`~.aerosol.Aerosol.per_particle`). A new
+configuration (AC, purifier, layout) swaps in its transport step; what is in the air carries
+over. The free parameters a calibration fits are in :mod:`.twin`.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from hashlib import sha256
+from pathlib import Path
 
 import numpy as np
 
@@ -26,19 +33,21 @@ from ..clock import RealClock, SimClock
 from ..errors import AerosafeError
 from ..protocol.plan import AcState, PurifierState
 from ..protocol.testbed import BASE_LAYOUT, Testbed
-from .aerosol import BACKGROUND, FOG, N_BINS, Aerosol
-from .flow import AirConfig, solve_flow
+from .aerosol import BACKGROUND, FOG, N_BINS, Aerosol, load_aerosol
+from .flow import SINK_STEP_S, AirConfig, solve_flow
 from .room import VoxelRoom
 from .sources import (
     Puff,
+    PuffTrack,
     ac_vent,
     exhaust_of,
     mouth_position,
-    puff_distribution,
     purifier_vent,
+    start_puff,
 )
 from .sps30 import Sps30Bank
 from .transport import DEFAULT_DIFFUSIVITY, Transport, build_transport, step_for
+from .twin import DEFAULTS, TwinParameters, load_calibration
 
 COUGH_FLOW_M3_PER_S = 2.6e-3   # the emulator's compressor valve: 2.6 L/s
 FOG_OUTPUT_UG_PER_S = 1000.0   # aerosol the fog machine loads into the tube per second
@@ -47,7 +56,9 @@ RELAYS = {"cougher.fog": "fog", "cougher.compressor": "compressor"}
 """The cough emulator's relays in the world, by device role."""
 SPENT_UG_M3 = 1e-4             # a puff whose densest voxel holds less is dropped
 PRUNE_EVERY_S = 30.0           # how often spent puffs are looked for (simulated seconds)
+MERGE_AFTER_S = 600.0          # an evaporated release this old joins its aerosol's pool
 
+_BACKGROUND_PER_PARTICLE = BACKGROUND.per_particle(0.0)
 _CACHE: OrderedDict[tuple, Transport] = OrderedDict()
 _CACHE_SIZE = 24
 
@@ -59,8 +70,15 @@ class SimError(AerosafeError, ValueError):
 @dataclass
 class Release:
     time_s: float
-    particles: np.ndarray  # per bin, 0.3-10 um
+    count: float  # particles between 0.3 and 10 um when released
     aerosol: Aerosol
+    track: PuffTrack | None = None
+    """While the puff still travels on its own momentum."""
+    deposition_s: float = 0.0
+    """Deposition exposure so far: the integral of the deposition factor over its age."""
+    sections: np.ndarray | None = None
+    """A pool of old, evaporated releases merged into one (see ``World._consolidate``):
+    its airborne particles per size section when it was made; ``count`` is then 1."""
 
 
 def _locked(method):
@@ -89,9 +107,34 @@ class World:
     diffusivity_m2_per_s: float = DEFAULT_DIFFUSIVITY
     fog_output_ug_per_s: float = FOG_OUTPUT_UG_PER_S
     mouth_height_m: float = MOUTH_HEIGHT_M
+    params: TwinParameters = DEFAULTS
+    """The twin's free parameters (a calibration's; :mod:`.twin`)."""
+
+    @classmethod
+    def for_testbed(cls, testbed: Testbed, *, aerosol: str | Aerosol | None = None,
+                    calibration: str | Path | TwinParameters | None = None,
+                    **options) -> World:
+        """The twin of a testbed with its own aerosol and calibration (its ``aerosol:`` and
+        ``calibration:`` keys) unless ``aerosol`` or ``calibration`` says otherwise."""
+        aerosol = testbed.aerosol if aerosol is None else aerosol
+        if not isinstance(aerosol, Aerosol):
+            aerosol = load_aerosol(aerosol)
+        calibration = testbed.calibration if calibration is None else calibration
+        if calibration is None:
+            params = DEFAULTS
+        elif isinstance(calibration, TwinParameters):
+            params = calibration
+        else:
+            params = load_calibration(calibration)
+        return cls(testbed, aerosol=aerosol, params=params, **options)
 
     def __post_init__(self) -> None:
         self.dt_s = step_for(self.resolution_m)
+        changes = {k: v for k, v in (("volatile_fraction", self.params.volatile_fraction),
+                                     ("evaporation_s", self.params.evaporation_s))
+                   if v is not None}
+        if changes and self.aerosol.volatile_fraction > 0 or "volatile_fraction" in changes:
+            self.aerosol = self.aerosol.with_changes(**changes)
         self.layout = BASE_LAYOUT
         self.ac = AcState(power=False)
         self.purifier = PurifierState(power=False)
@@ -123,6 +166,13 @@ class World:
         self.sensor_ids = [s.id for s in self.testbed.sensors]
         serials = [f"SIM{self.seed:04d}{i:04d}" for i in range(len(self.sensor_ids))]
         self.sensors = Sps30Bank(serials, np.random.default_rng(self.seed))
+        unknown = set(self.params.sensor_gains) - set(self.sensor_ids)
+        if unknown:
+            raise SimError(f"calibration names sensor {sorted(unknown)[0]!r}, which testbed "
+                           f"{self.testbed.name!r} does not have")
+        self.sensors.gains = self.sensors.gains * np.array(
+            [self.params.sensor_gains.get(s, 1.0) for s in self.sensor_ids])
+        self._centres = None
         self._configure()
 
     # ---- configuration ---------------------------------------------------------------------
@@ -150,6 +200,39 @@ class World:
         self.transport = transport
         if self.tracers.shape[0] not in (0, self.room.n):
             raise AssertionError("voxel count changed with the configuration")
+        self._mixing()
+        self._local_sinks()
+
+    def _mixing(self) -> None:
+        """The room's turbulent velocity and what follows from it: the eddy turnover rate,
+        the speed at which a puff stops, the deposition factor."""
+        volume = self.room.air_volume_m3
+        # kinetic energy the jets bring in per second and per kg of the room's air (W/kg)
+        epsilon = sum(0.5 * v.flow_m3_per_s * (v.flow_m3_per_s / v.jet_area_m2) ** 2
+                      for v in self.air.vents) / volume
+        scale = volume ** (1 / 3)
+        jets = (self.params.jet_mixing * epsilon * scale) ** (1 / 3)
+        self.turbulence_m_per_s = float(np.hypot(self.params.natural_mixing_m_s, jets))
+        self.mixing_per_s = self.turbulence_m_per_s / scale
+        self.deposition_factor = self.params.deposition_scale * (
+            1 + self.params.deposition_turbulence * self.turbulence_m_per_s / 0.1)
+        fluid = self.room.fluid.ravel()
+        self._fluid_share = fluid / fluid.sum()
+
+    def _local_sinks(self) -> None:
+        """The AC's own sinks (coil and filter, outdoor air), a share of each step kept per
+        voxel of its intake; None when it has none."""
+        self._ac_keep = None
+        removal = self.params.ac_fresh_air_fraction + (
+            1 - self.params.ac_fresh_air_fraction) * self.params.ac_filter_efficiency
+        if not (self.ac.power and removal > 0):
+            return
+        vent = ac_vent(self.testbed, self.ac.fan, self.ac.location)
+        cells = self.room.region(vent.intake, vent.flow_m3_per_s * SINK_STEP_S)
+        keep = np.ones(self.room.n)
+        keep[cells] = 1 - removal * vent.flow_m3_per_s * self.dt_s / (
+            len(cells) * self.room.voxel_m3)
+        self._ac_keep = keep
 
     @_locked
     def set_ac(self, power: bool, fan: str | None = None, location: str | None = None) -> None:
@@ -253,13 +336,21 @@ class World:
             raise SimError("no cougher on the testbed (testbed agents.cougher)")
         cell, heading = self.agents["cougher"]
         mouth = mouth_position(self.testbed, cell, heading, self.mouth_height_m)
-        column = puff_distribution(self.room, mouth, heading, puff)
+        track = start_puff(mouth, heading, puff, self.params.cough_reach_scale)
+        column = track.distribution(self.room, self.centres)
         self._changes += 1
         self.tracers = (column[:, None] if self.tracers.size == 0
                         else np.column_stack([self.tracers, column]))
-        self.releases.append(Release(self.clock.now_s,
-                                     self.aerosol.numbers_for_mass(puff.mass_ug), self.aerosol))
-        self._event("cough", f"{puff.volume_m3 * 1e3:.2f} L, {puff.mass_ug / 1e3:.1f} mg")
+        mass = puff.mass_ug * self.params.source_scale
+        self.releases.append(Release(self.clock.now_s, self.aerosol.count_for_mass(mass),
+                                     self.aerosol, track))
+        self._event("cough", f"{puff.volume_m3 * 1e3:.2f} L, {mass / 1e3:.1f} mg")
+
+    @property
+    def centres(self) -> np.ndarray:
+        if self._centres is None:
+            self._centres = self.room.centres()
+        return self._centres
 
     # ---- time ------------------------------------------------------------------------------
     @_locked
@@ -274,9 +365,46 @@ class World:
             listener(target)
         while self._t + self.dt_s <= target + 1e-9:
             if self.tracers.size:
-                self.tracers = self.transport.step(self.tracers)
+                self._step()
                 self._drop_spent()
             self._t += self.dt_s
+
+    def _step(self) -> None:
+        """One step of every tracer: transport and sinks, the AC's sinks, room-scale
+        mixing, and the puffs that still travel laid where they have got to."""
+        dt = self.dt_s
+        tracers = self.transport.step(self.tracers)
+        if self._ac_keep is not None:
+            tracers *= self._ac_keep[:, None]
+        travelling = [k for k, r in enumerate(self.releases) if r.track is not None]
+        mixed = 1 - np.exp(-self.mixing_per_s * dt)
+        if len(travelling) < len(self.releases):
+            settled = np.ones(len(self.releases), bool)
+            settled[travelling] = False
+            part = tracers[:, settled] if travelling else tracers
+            part = (1 - mixed) * part + mixed * np.outer(self._fluid_share, part.sum(axis=0))
+            if travelling:
+                tracers[:, settled] = part
+            else:
+                tracers = part
+        for k in travelling:
+            release = self.releases[k]
+            held = float(tracers[:, k].sum())  # what the sinks it passed left of it
+            track = release.track
+            moving = track.advance(dt, self._velocity_at(track.centre_m), self.room,
+                                   self.turbulence_m_per_s)
+            tracers[:, k] = held * track.distribution(self.room, self.centres)
+            if not moving:  # from now on the flow carries it
+                release.track = None
+        for release in self.releases:
+            release.deposition_s += dt * self.deposition_factor
+        self.tracers = tracers
+
+    def _velocity_at(self, point: np.ndarray) -> np.ndarray:
+        velocity = self.transport.velocity
+        if velocity is None:
+            return np.zeros(3)
+        return velocity[self.room.voxel_of(point)]
 
     def _drop_spent(self) -> None:
         """Forget the puffs whose densest voxel holds less than :data:`SPENT_UG_M3`: a
@@ -285,10 +413,9 @@ class World:
         if self._t < self._next_prune_s or not self.tracers.size:
             return
         self._next_prune_s = self._t + PRUNE_EVERY_S
+        self._consolidate()
         peak_share = self.tracers.max(axis=0) / self.room.voxel_m3
-        mass = np.array([float(r.particles @ (r.aerosol.survival(self._t - r.time_s)
-                                              * r.aerosol.particle_mass_ug))
-                         for r in self.releases])
+        mass = np.array([float(self._seen(r)[1].sum()) for r in self.releases])
         alive = (peak_share * mass > SPENT_UG_M3) | (self._t - np.array(
             [r.time_s for r in self.releases]) < PRUNE_EVERY_S)
         if not alive.all():
@@ -309,21 +436,73 @@ class World:
         self._bins_key, self._bins = key, self._bins_now()
         return self._bins
 
+    def _seen(self, release: Release) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Number, mass (ug) and diameter sum per bin of a whole release now, as the SPS30
+        responds to its aerosol."""
+        response = np.asarray(release.aerosol.sps30_response)
+        if release.sections is not None:
+            parts = release.aerosol.per_particle(np.inf, numbers=release.sections,
+                                                 exposure_s=release.deposition_s)
+        else:
+            age = self._t - release.time_s
+            scale = release.deposition_s / age if age > 0 else 1.0
+            parts = release.aerosol.per_particle(age, scale)
+        return tuple(release.count * response * part for part in parts)
+
+    def _consolidate(self) -> None:
+        """Merge the releases that have evaporated and no longer travel into one pool per
+        aerosol. Their clouds have long mixed through the room by then, so one column,
+        weighted by the mass each carries, stands for them; totals per size section are
+        kept exactly. Without this, a residue that stays would keep a tracer per cough of a
+        long sweep (each costs a transport product per step)."""
+        old = [k for k, r in enumerate(self.releases)
+               if r.track is None and (r.sections is not None or self._t - r.time_s
+                                       > max(MERGE_AFTER_S, r.aerosol.evaporated_by_s()))]
+        for aerosol in {self.releases[k].aerosol for k in old}:
+            group = [k for k in old if self.releases[k].aerosol == aerosol]
+            if len(group) < 2:
+                continue
+            totals = np.zeros_like(aerosol.number_fraction)
+            weights = []
+            for k in group:
+                r = self.releases[k]
+                share = float(self.tracers[:, k].sum())
+                if r.sections is not None:
+                    now, _ = aerosol.sections(np.inf, numbers=r.sections,
+                                              exposure_s=r.deposition_s)
+                else:
+                    age = self._t - r.time_s
+                    now, _ = aerosol.sections(age, r.deposition_s / age)
+                    now = now * r.count
+                totals += share * now
+                weights.append(share * float(now @ aerosol.particle_mass_ug))
+            w = np.array(weights)
+            column = self.tracers[:, group] @ (w / w.sum()) if w.sum() > 0 else \
+                self.tracers[:, group[0]]
+            held = float(column.sum())
+            pool = Release(self.releases[group[0]].time_s, 1.0, aerosol,
+                           sections=totals / held if held > 0 else totals)
+            keep = [k for k in range(len(self.releases)) if k not in group]
+            self.tracers = np.ascontiguousarray(
+                np.column_stack([self.tracers[:, keep], column]))
+            self.releases = [self.releases[k] for k in keep] + [pool]
+            self._changes += 1
+            return  # one aerosol a call: the indices have changed
+
     def _bins_now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        unit = BACKGROUND.numbers_for_mass(1.0)  # particles in 1 ug of background aerosol
-        per_m3 = unit * self.background_pm2_5 / float(unit[:3] @ BACKGROUND.particle_mass_ug[:3])
+        n, m, d = _BACKGROUND_PER_PARTICLE
+        per_m3 = self.background_pm2_5 / float(m[:3].sum())  # background particles per m3
         count = len(self.sensor_ids)
-        numbers = np.tile(per_m3 * 1e-6, (count, 1))
-        mass = np.tile(per_m3 * BACKGROUND.particle_mass_ug, (count, 1))
-        diameters = numbers * BACKGROUND.particle_diameter_um
+        numbers = np.tile(n * per_m3 * 1e-6, (count, 1))
+        mass = np.tile(m * per_m3, (count, 1))
+        diameters = np.tile(d * per_m3 * 1e-6, (count, 1))
         if self.tracers.size:
             share = self._probe @ self.tracers / self.room.voxel_m3  # (sensors, releases) 1/m3
             for k, release in enumerate(self.releases):
-                alive = release.particles * release.aerosol.survival(self._t - release.time_s)
-                per_cm3 = share[:, k, None] * alive[None, :] * 1e-6
-                numbers = numbers + per_cm3
-                mass = mass + per_cm3 * 1e6 * release.aerosol.particle_mass_ug
-                diameters = diameters + per_cm3 * release.aerosol.particle_diameter_um
+                rn, rm, rd = self._seen(release)
+                numbers = numbers + share[:, k, None] * rn[None, :] * 1e-6
+                mass = mass + share[:, k, None] * rm[None, :]
+                diameters = diameters + share[:, k, None] * rd[None, :] * 1e-6
         return numbers, mass, diameters
 
     @_locked
@@ -354,9 +533,7 @@ class World:
         self.sync()
         total = np.zeros(N_BINS)
         for k, release in enumerate(self.releases):
-            share = float(self.tracers[:, k].sum())
-            total += (share * release.particles * release.aerosol.survival(self._t - release.time_s)
-                      * release.aerosol.particle_mass_ug)
+            total += float(self.tracers[:, k].sum()) * self._seen(release)[1]
         return total
 
     def _event(self, source: str, value: str) -> None:

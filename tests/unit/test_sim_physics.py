@@ -6,10 +6,16 @@ import numpy as np
 import pytest
 
 from aerosafe_daq.protocol import load_testbed
-from aerosafe_daq.sim.aerosol import FIELDS, FOG, N_BINS, SALT, sps30_fields
+from aerosafe_daq.sim.aerosol import FIELDS, FOG, N_BINS, RESPIRATORY, SALT, sps30_fields
 from aerosafe_daq.sim.flow import AirConfig, solve_flow
 from aerosafe_daq.sim.room import VoxelRoom
-from aerosafe_daq.sim.sources import Puff, ac_vent, purifier_vent
+from aerosafe_daq.sim.sources import (
+    PUFF_COEFFICIENT,
+    Puff,
+    ac_vent,
+    purifier_vent,
+    start_puff,
+)
 from aerosafe_daq.sim.sps30 import Sps30Bank
 from aerosafe_daq.sim.transport import build_transport
 from aerosafe_daq.sim.world import World
@@ -104,10 +110,9 @@ def test_both_transport_methods_tell_the_same_story():
 
 def test_bins_make_consistent_sps30_outputs():
     assert FOG.number_fraction.sum() == pytest.approx(1.0)
-    assert np.all(np.diff(FOG.particle_diameter_um) > 0)
-    numbers = FOG.numbers_for_mass(1e6) * 1e-6  # 1 g in a m3... per cm3
-    fields = sps30_fields(numbers, numbers * 1e6 * FOG.particle_mass_ug,
-                          numbers * FOG.particle_diameter_um)
+    count = FOG.count_for_mass(1e6)  # 1 g of fresh fog in a m3
+    numbers, mass, dsum = (count * part for part in FOG.per_particle(0.0))
+    fields = sps30_fields(numbers * 1e-6, mass, dsum * 1e-6)
     assert list(fields) == list(FIELDS)
     pm = [fields[k] for k in ("pm1_0", "pm2_5", "pm4_0", "pm10")]
     nc = [fields[k] for k in ("nc0_5", "nc1_0", "nc2_5", "nc4_0", "nc10")]
@@ -116,17 +121,56 @@ def test_bins_make_consistent_sps30_outputs():
     assert 0.3 < fields["typical_size"] < 2.5
 
 
-def test_fog_evaporates_fast_then_slowly_and_salt_does_not():
-    fog = FOG.survival(np.array([15.0, 60.0, 600.0]))[:, 2]
-    assert 0.3 < fog[0] < 0.6 and fog[1] < 0.1 and fog[2] < 1e-3
-    salt = SALT.survival(np.array([600.0]))[0]  # no evaporation: deposition alone
-    assert np.allclose(salt, np.exp(-600 * np.array(SALT.deposition_per_s)))
-    assert np.all(np.diff(salt) < 0)  # the bigger the particle, the faster it deposits
+def test_shipped_aerosols_have_the_size_mix_an_sps30_reports():
+    def ratio(aerosol, a, b):
+        n, m, d = aerosol.per_particle(0.0)
+        f = sps30_fields(n, m, d)
+        return float(f[a] / f[b])
+    # fog: most of the PM2.5 mass below 1 um (REFERENCE section 7)
+    assert ratio(FOG, "pm1_0", "pm2_5") > 0.7
+    # salt: the robwiss chamber's SPS30 mass ratios (PM1/PM2.5 0.43, PM10/PM2.5 1.53)
+    assert ratio(SALT, "pm1_0", "pm2_5") == pytest.approx(0.43, abs=0.05)
+    assert ratio(SALT, "pm10", "pm2_5") == pytest.approx(1.53, rel=0.1)
+    # dried respiratory nuclei: mostly above 1 um
+    assert ratio(RESPIRATORY, "pm1_0", "pm2_5") < 0.3
+    assert {a.name for a in (FOG, SALT, RESPIRATORY)} == {"fog", "salt", "respiratory"}
+    assert SALT.volatile_fraction == RESPIRATORY.volatile_fraction == 0.0
+
+
+def visible_mass(aerosol, age, scale=1.0):
+    return float(aerosol.per_particle(age, scale)[1].sum())
+
+
+def test_fog_loses_its_volatile_share_smallest_droplets_first_and_keeps_a_residue():
+    fresh = visible_mass(FOG, 0.0)
+    residue = 1 - FOG.volatile_fraction
+    # a 0.5 um droplet evaporates 4x faster than a 1 um one (d squared): the mass between
+    # 0.3 and 1 um goes first, so PM1 falls faster than PM2.5
+    early = FOG.per_particle(FOG.evaporation_s / 4)[1]
+    start = FOG.per_particle(0.0)[1]
+    assert early[:2].sum() / start[:2].sum() < early[2] / start[2]
+    # in the end what is left is the residue (less what shrank below 0.3 um), which stays
+    late = visible_mass(FOG, 50 * FOG.evaporation_s, 0.0)
+    assert 0.3 * residue * fresh < late < residue * fresh * 1.0001
+    assert visible_mass(FOG, 100 * FOG.evaporation_s, 0.0) == pytest.approx(late, rel=1e-3)
+
+
+def test_salt_only_deposits_and_the_bigger_the_faster():
+    n0 = SALT.per_particle(0.0)[0]
+    n = SALT.per_particle(3600.0)[0]
+    survival = n / n0
+    assert np.all(np.diff(survival) < 0)
+    # the 1-2.5 um bin decays at about its still-air rate (0.9 /h)
+    assert survival[2] == pytest.approx(np.exp(-0.9), rel=0.15)
+    # twice the deposition factor squares the survival
+    assert SALT.per_particle(3600.0, 2.0)[0][2] / n0[2] == pytest.approx(
+        survival[2] ** 2, rel=0.05)
 
 
 def truth(mass_ug_m3: float, units: int = 1):
-    numbers = np.tile(FOG.numbers_for_mass(mass_ug_m3) * 1e-6, (units, 1))
-    return numbers, numbers * 1e6 * FOG.particle_mass_ug, numbers * FOG.particle_diameter_um
+    count = FOG.count_for_mass(mass_ug_m3)
+    n, m, d = (count * part for part in FOG.per_particle(0.0))
+    return np.tile(n * 1e-6, (units, 1)), np.tile(m, (units, 1)), np.tile(d * 1e-6, (units, 1))
 
 
 def test_sps30_noise_is_a_few_tenths_at_background_and_percent_at_high_levels():
@@ -170,19 +214,55 @@ def test_a_configuration_is_computed_once():
     assert one.transport is not two.transport
 
 
-def test_the_cough_puff_reaches_about_two_metres():
-    assert 1.0 <= Puff(0.0018, 0.95, 1.0).reach_m <= 2.5
-    assert 1.0 <= Puff(0.0024, 0.95, 1.0).reach_m <= 2.5
+def test_the_paper_cough_reaches_2_5_m_in_still_air_and_less_in_a_stirred_room():
+    cough = Puff(0.0021, 0.0021 / 2.6e-3, 1.0)  # the mannequin: 2.6 L/s, 2.1 L
+    assert cough.exit_speed_m_per_s == pytest.approx(2.6e-3 / 3.8e-4)
+    assert cough.reach_m(0.03) == pytest.approx(2.5, rel=1e-6)
+    # measured from the puff's virtual origin s_v (behind the mouth), s* + s_v ~ (u')^(-1/3)
+    k = PUFF_COEFFICIENT * cough.impulse_m4_per_s ** 0.25
+    s_v = k * (k / 4 / cough.exit_speed_m_per_s) ** (1 / 3)
+    assert cough.reach_m(0.3) + s_v == pytest.approx((2.5 + s_v) / 10 ** (1 / 3), rel=1e-6)
+    assert cough.reach_m(0.3) < cough.reach_m(0.1) < cough.reach_m(0.03)
+    assert Puff(0.0018, 0.7, 1.0).reach_m() < cough.reach_m() < Puff(0.0024, 0.92, 1).reach_m()
     assert N_BINS == 5
 
 
-def test_spent_puffs_are_forgotten_without_changing_what_a_sensor_sees(monkeypatch):
-    """A long sweep releases a puff per trial; one that has decayed below a thousandth of the
-    SPS30's resolution everywhere is dropped (each kept puff costs every transport step)."""
+def test_the_puff_travels_slows_and_grows_before_the_flow_takes_it():
+    room = VoxelRoom(CHAMBER.model_copy(update={"furniture": [], "layouts": {}}), 0.1)
+    cough = Puff(0.0021, 0.0021 / 2.6e-3, 1.0)
+    track = start_puff(np.array([0.3, 1.5, 1.2]), "E", cough)
+    positions, speeds = [0.3], []
+    while track.advance(0.5, np.zeros(3), room, 0.03):
+        positions.append(track.centre_m[0])
+        speeds.append(track.speed())
+    travelled = positions[-1] - 0.3
+    assert travelled == pytest.approx(cough.reach_m(0.03), rel=0.1)  # the 3 m room is long enough
+    assert np.all(np.diff(speeds) < 0) and np.all(np.diff(positions) > 0)
+    assert track.sigma_m > 0.1 * travelled  # it entrained room air on the way
+    # s + s_v = C (I t)^(1/4) from the virtual origin: four times the time, sqrt(2) times
+    # the distance once t >> t0
+    s_v = track.coefficient * track.impulse ** 0.25 * track.t0 ** 0.25
+    assert (track._along(8.0) + s_v) / (track._along(2.0) + s_v) == pytest.approx(
+        2 ** 0.5, rel=0.01)
+    # a wall ahead stops it: heading west from 0.3 m off the west wall
+    blocked = start_puff(np.array([0.3, 1.5, 1.2]), "W", cough)
+    for _ in range(3):
+        moving = blocked.advance(0.5, np.zeros(3), room, 0.03)
+    assert not moving and blocked.centre_m[0] > 0.0
+
+
+def test_spent_and_old_puffs_are_forgotten_or_merged_without_changing_what_a_sensor_sees(
+        monkeypatch):
+    """A long sweep releases a puff per trial. One that has decayed below a thousandth of
+    the SPS30's resolution everywhere is dropped; evaporated ones that have mixed through the
+    room are merged into one pool per aerosol (each kept puff costs every transport step, and
+    a fog residue that stays would otherwise keep one per cough)."""
     from aerosafe_daq.sim import world as world_module
 
-    def sweep(spent_ug_m3):
-        monkeypatch.setattr(world_module, "SPENT_UG_M3", spent_ug_m3)
+    def sweep(prune):
+        if not prune:
+            monkeypatch.setattr(world_module, "SPENT_UG_M3", 0.0)
+            monkeypatch.setattr(world_module, "MERGE_AFTER_S", float("inf"))
         world = World(CHAMBER, resolution_m=0.3)
         world.set_ac(True, "high")
         world.place("cougher", (1, 1), "N")
@@ -192,10 +272,10 @@ def test_spent_puffs_are_forgotten_without_changing_what_a_sensor_sees(monkeypat
             world.clock.advance(20 * 60)
             kept.append(len(world.releases))
             truth.append(world.bins_at_sensors()[1].sum(axis=1))  # true mass, ug/m3
-        return kept, np.array(truth)
+        return kept, np.array(truth), world.airborne_mass_ug().sum()
 
-    spent = world_module.SPENT_UG_M3
-    kept_all, truth_all = sweep(0.0)
-    kept, truth = sweep(spent)
-    assert kept_all[-1] == 12 and max(kept) <= 4  # without pruning every puff stays
-    assert np.abs(truth - truth_all).max() < 1e-3  # what the sensors see does not change
+    kept, truth, mass = sweep(True)
+    kept_all, truth_all, mass_all = sweep(False)
+    assert kept_all[-1] == 12 and max(kept) <= 5  # without pruning every puff stays
+    assert np.abs(truth - truth_all).max() < 1e-3 * truth_all.max()
+    assert mass == pytest.approx(mass_all, rel=1e-4)  # merging keeps the mass

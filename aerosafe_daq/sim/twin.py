@@ -1,0 +1,173 @@
+"""The twin's free parameters: what a calibration may change, with its bounds and meaning.
+
+A room's twin is its testbed file (geometry, devices' flows, sensors) plus these numbers,
+which no datasheet gives and a lab's own recordings decide. The defaults are physical priors
+(REFERENCE section 7); ``aerosafe sim calibrate`` fits them and writes a calibration file
+that every consumer of the simulator takes (:func:`load_calibration`):
+
+.. code-block:: yaml
+
+    # calibration.yaml
+    testbed: office
+    parameters: {natural_mixing_m_s: 0.041, jet_mixing: 0.62, ...}
+    sensor_gains: {s00: 1.04, s01: 0.97}
+
+None of them changes the flow field or the transport matrix, so the matrices of a
+configuration are built once whatever a calibration tries.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+from ..errors import AerosafeError
+
+
+class CalibrationError(AerosafeError, ValueError):
+    """A calibration file that cannot be used."""
+
+
+@dataclass(frozen=True)
+class Parameter:
+    name: str
+    default: float | None
+    low: float
+    high: float
+    unit: str
+    log: bool
+    doc: str
+
+
+PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
+    Parameter("natural_mixing_m_s", 0.03, 0.005, 0.2, "m/s", True,
+              "Turbulent velocity of the room's air with nothing running (thermal plumes of "
+              "people, sensors and walls). Sets how fast room-scale eddies mix it and the "
+              "speed at which a cough's puff stops travelling."),
+    Parameter("jet_mixing", 1.0, 0.05, 5.0, "", True,
+              "Share of the jets' kinetic energy (AC, purifier outlet) that drives "
+              "room-scale turbulence, u' = (jet_mixing * epsilon * L)^(1/3)."),
+    Parameter("volatile_fraction", None, 0.0, 0.98, "", False,
+              "Share of a fresh particle's mass that evaporates (default: the aerosol's)."),
+    Parameter("evaporation_s", None, 2.0, 900.0, "s", True,
+              "Evaporation time constant of a 1 um particle; it grows as d squared "
+              "(default: the aerosol's)."),
+    Parameter("deposition_scale", 1.0, 0.2, 5.0, "", True,
+              "Multiplies the aerosol's still-air deposition rates."),
+    Parameter("deposition_turbulence", 0.5, 0.0, 3.0, "", False,
+              "Deposition grows with the room's turbulence: still-air rate times "
+              "(1 + deposition_turbulence * u' / 0.1 m/s)."),
+    Parameter("ac_filter_efficiency", 0.0, 0.0, 0.9, "", False,
+              "Share of the particles the AC's coil and filter take out of the air it draws "
+              "in (a recirculating mixing fan: 0)."),
+    Parameter("ac_fresh_air_fraction", 0.0, 0.0, 1.0, "", False,
+              "Share of the AC's flow that is outdoor air (exhausting as much of the room's)."),
+    Parameter("cough_reach_scale", 1.0, 0.4, 2.5, "", True,
+              "Multiplies the puff's penetration coefficient (the paper's mannequin reaches "
+              "2.5 m in still air at 1)."),
+    Parameter("source_scale", 1.0, 0.05, 20.0, "", True,
+              "Multiplies the aerosol mass a release carries (the fog machine's output)."),
+)}
+
+
+@dataclass(frozen=True)
+class TwinParameters:
+    """One value per :data:`PARAMETERS` entry (None: the aerosol's own), plus sensor gains."""
+
+    natural_mixing_m_s: float = 0.03
+    jet_mixing: float = 1.0
+    volatile_fraction: float | None = None
+    evaporation_s: float | None = None
+    deposition_scale: float = 1.0
+    deposition_turbulence: float = 0.5
+    ac_filter_efficiency: float = 0.0
+    ac_fresh_air_fraction: float = 0.0
+    cough_reach_scale: float = 1.0
+    source_scale: float = 1.0
+    sensor_gains: dict[str, float] = field(default_factory=dict, hash=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for name, spec in PARAMETERS.items():
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if not spec.low <= value <= spec.high:
+                raise CalibrationError(f"twin parameter {name} = {value:g} is outside "
+                                       f"[{spec.low:g}, {spec.high:g}]")
+        for sensor, gain in self.sensor_gains.items():
+            if not 0.2 <= gain <= 5:
+                raise CalibrationError(f"sensor gain of {sensor} = {gain:g} is outside "
+                                       "[0.2, 5]")
+
+    def values(self) -> dict[str, float | None]:
+        return {name: getattr(self, name) for name in PARAMETERS}
+
+    def with_values(self, **values) -> TwinParameters:
+        return replace(self, **values)
+
+    def to_dict(self) -> dict:
+        out = {k: v for k, v in asdict(self).items() if k != "sensor_gains" and v is not None}
+        return {"parameters": out, "sensor_gains": dict(self.sensor_gains)}
+
+
+DEFAULTS = TwinParameters()
+
+
+def save_calibration(path: Path, params: TwinParameters, *, testbed: str,
+                     extra: dict | None = None) -> None:
+    from ruamel.yaml import YAML
+
+    yaml = YAML()
+    yaml.default_flow_style = False
+    body = {"testbed": testbed, **_plain(params.to_dict())}
+    if extra:
+        body.update(_plain(extra))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.tmp")
+    with temporary.open("w") as handle:
+        handle.write("# A twin calibration: aerosafe sim trial --calibration FILE, or\n"
+                     "# calibration: FILE in a testbed or a profile's sim entries.\n")
+        yaml.dump(body, handle)
+    temporary.replace(path)
+
+
+def _plain(value):
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if hasattr(value, "item"):
+        return value.item()
+    if isinstance(value, float):
+        return float(f"{value:.6g}")
+    return value
+
+
+def load_calibration(path: str | Path) -> TwinParameters:
+    """The parameters of a calibration file (one-line errors naming the file)."""
+    from ruamel.yaml import YAML, YAMLError
+
+    path = Path(path)
+    try:
+        data = YAML(typ="safe").load(path.read_text())
+    except OSError as exc:
+        raise CalibrationError(f"calibration {path}: cannot read ({exc.strerror})") from None
+    except YAMLError as exc:
+        raise CalibrationError(f"calibration {path}: not YAML "
+                               f"({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("parameters", {}), dict):
+        raise CalibrationError(f"calibration {path}: expected 'parameters:' mapping")
+    values = data.get("parameters") or {}
+    known = {f.name for f in fields(TwinParameters)} - {"sensor_gains"}
+    unknown = set(values) - known
+    if unknown:
+        raise CalibrationError(f"calibration {path}: unknown parameter "
+                               f"{sorted(unknown)[0]!r} (known: {', '.join(PARAMETERS)})")
+    gains = data.get("sensor_gains") or {}
+    if not isinstance(gains, dict):
+        raise CalibrationError(f"calibration {path}: sensor_gains must map sensors to gains")
+    try:
+        return TwinParameters(**{k: float(v) for k, v in values.items()},
+                              sensor_gains={str(k): float(v) for k, v in gains.items()})
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f"calibration {path}: {exc}") from None
