@@ -1,8 +1,8 @@
 """``aerosafe analyze``, ``aerosafe cadr`` and ``aerosafe report``: residence time from PM data.
 
-Each reads a session folder or a single PM file (our Parquet, a Sensirion ControlCenter EDF
-log, a CSV log); logs without events get their releases found automatically, each becoming
-a trial.
+Each reads a session folder, a folder of per-sensor logs, or a single PM file (our Parquet,
+a Sensirion ControlCenter EDF log, a CSV log); logs without events get their releases found
+automatically, each becoming a trial.
 """
 
 from __future__ import annotations
@@ -29,15 +29,21 @@ def register(root: typer.Typer) -> None:
 
 
 def analyze(
-    source: Path = typer.Argument(..., help="A session folder, or one PM file (.parquet, "
-                                  ".edf, .csv)."),
+    source: Path = typer.Argument(..., help="A session folder, a folder of per-sensor logs "
+                                  "(.edf, .csv), or one PM file (.parquet, .edf, .csv)."),
     size: str = typer.Option("pm2_5", help=f"Which mass size: {', '.join(MASS_FIELDS)}."),
     out: Path | None = typer.Option(None, help="Where residence.parquet goes (default: the "
                                     "session folder, or beside the file)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the rows as JSON instead of "
+                                 "tables."),
 ) -> None:
     """Baseline, peak, MRT, first moment, tau and decay rate per trial and sensor."""
     with reporting():
         _, result, path = _analyze(source, size, out)
+    if as_json:
+        print(result.to_json(orient="records", indent=2))
+        print(f"wrote {path} ({len(result)} rows)", file=sys.stderr)
+        return
     _print_tables(result, size)
     print(f"wrote {path} ({len(result)} rows)")
 
@@ -54,7 +60,7 @@ def _analyze(source: Path, size: str, out: Path | None):
         raise ArgumentError(f"--size {size!r}: use one of {', '.join(MASS_FIELDS)}")
     _exists(source)
     log = read_pm(source)
-    result = analyze_pm(log.pm, size=size)
+    result = analyze_pm(log.pm, size=size, next_release_s=log.next_release_s)
     if result.empty:
         raise ArgumentError(f"{source}: no trial to analyse: no cough recorded, and no release "
                             "found in the log (a rise of at least 10 ug/m3 within 30 s)")
@@ -78,6 +84,10 @@ def _print_tables(result, size: str) -> None:
             cells = [fmt_number(getattr(r, field), digits) for field, digits in _CELLS]
             table.add_row(str(r.sensor), *cells, "yes" if r.returned else "no")
         console.print(table)
+        notes = rows[rows.reason != ""].groupby("reason", sort=False)["sensor"]
+        for why, sensors in notes:
+            console.print(f"  not returned, {', '.join(map(str, sensors))}: {why}",
+                          highlight=False, soft_wrap=True)
 
 
 def _exists(path: Path) -> None:
@@ -116,7 +126,8 @@ def cadr(
 
 
 def report(
-    source: Path = typer.Argument(..., help="A session folder, or one PM file."),
+    source: Path = typer.Argument(..., help="A session folder, a folder of per-sensor logs, "
+                                  "or one PM file."),
     size: str = typer.Option("pm2_5", help=f"Which mass size: {', '.join(MASS_FIELDS)}."),
     out: Path | None = typer.Option(None, help="Folder for the figures and report.md "
                                     "(default: SESSION/report)."),

@@ -5,11 +5,14 @@ The pm table is the one a session writes (``session, trial, sensor, time, t, pm1
 where the trial never coughed (those rows are left out). Samples are put on a grid of
 ``period_s`` (1 s): ``t`` is rounded to it, so sensors whose clocks differ by a fraction of a
 sample line up; two samples of one sensor in one grid cell are averaged. The room mean
-(``sensor = "room"``) is the mean, at each grid time, over the sensors that have a sample there.
+(``sensor = "room"``) is the mean, at each grid time, over the sensors that have a sample there
+(a sensor's lone empty cell between two samples is bridged by the mean of its neighbours).
 The figures and their definitions are those of :mod:`aerosafe_daq.residence.metrics`.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import numpy as np
 import pandas as pd
@@ -24,12 +27,16 @@ TRIALS_PER_PASS = 64  # trials whose grids are stacked into one (curves x sample
 
 def analyze_pm(pm: pd.DataFrame, *, size: str = "pm2_5",
                params: ResidenceParams = ResidenceParams(),
-               period_s: float = 1.0) -> pd.DataFrame:
+               period_s: float = 1.0,
+               next_release_s: Mapping[int, float] | None = None) -> pd.DataFrame:
     """One row per trial and sensor plus one per trial for the room mean (``sensor = "room"``).
 
     Columns: ``session`` (when ``pm`` has it), ``trial, sensor, baseline, noise, peak,
-    t_peak_s, mrt_s, t_mean_s, tau_s, decay_per_h, returned, fit_points, delta, k_range``;
-    ``size`` names the pm column analysed (ug/m3).
+    t_peak_s, mrt_s, t_mean_s, tau_s, decay_per_h, returned, fit_points, delta, k_range,
+    reason``; ``size`` names the pm column analysed (ug/m3). ``reason`` is empty where the
+    curve returned and else says why not (:func:`reason`). ``next_release_s`` maps the
+    trials whose window the next release ended to that release's ``t`` (s), as
+    :attr:`~aerosafe_daq.residence.importers.ImportedLog.next_release_s` does for one log.
     """
     _check(pm, size)
     keys = ["session", "trial"] if "session" in pm.columns else ["trial"]
@@ -102,7 +109,69 @@ def analyze_pm(pm: pd.DataFrame, *, size: str = "pm2_5",
     out["sensor"] = np.append(sensor_labels, ROOM)[se[rank]]
     for key in KEYS:
         out[key] = merged[key][rank]
-    return pd.DataFrame({k: np.asarray(v) for k, v in out.items()})
+    out = pd.DataFrame({k: np.asarray(v) for k, v in out.items()})
+    starts = _starts(tr[rank], se[rank], out["baseline"].to_numpy(), trial, sensor, tick, value,
+                     present.reshape(n_trials, n_sensors), trial_labels, period_s)
+    following = dict(next_release_s or {})
+    out["reason"] = [reason(r, s, following.get(int(r.trial)), period_s) if not r.returned
+                     else "" for r, s in zip(out.itertuples(), starts, strict=True)]
+    return out
+
+
+def reason(row, starts: tuple[bool, float] | None = None, next_release_t_s: float | None = None,
+           period_s: float = 1.0) -> str:
+    """Why a curve did not return, for the ``reason`` column (``row`` has ``baseline, peak``):
+
+    - ``no sample after the release``;
+    - ``no baseline window: the log starts at the release`` (or ``N s after`` it), or ``...: no
+      sample before the release`` when the sensor has samples in an earlier trial: baseline,
+      delta, MRT, t mean and tau are NaN, and only the sensor-range k is fitted (of ``ln c``);
+    - ``cut short by the next release at t = N s``: the next release found in the log ended
+      the trial's window (``pre_s`` before it, where the next trial's baseline starts);
+    - else ``not back to baseline by the end of the record``.
+
+    ``starts`` is (whether the curve's sensor has samples in an earlier trial, the ``t`` of its
+    first sample), needed for a curve without a baseline.
+    """
+    if not np.isfinite(row.peak):
+        return "no sample after the release"
+    parts = []
+    if not np.isfinite(row.baseline):
+        earlier, first_t = starts if starts is not None else (False, 0.0)
+        parts.append("no baseline window: " + (
+            "no sample before the release" if earlier
+            else "the log starts at the release" if first_t <= period_s
+            else f"the log starts {first_t:.0f} s after the release"))
+    if next_release_t_s is not None:
+        parts.append(f"cut short by the next release at t = {next_release_t_s:.0f} s")
+    return "; ".join(parts) or "not back to baseline by the end of the record"
+
+
+def _starts(tr, se, baseline, trial, sensor, tick, value, present, trial_labels, period_s
+            ) -> list[tuple[bool, float] | None]:
+    """For each result row without a baseline: whether its sensor (any sensor, for the room)
+    has samples in an earlier trial of the session, and the ``t`` of its first sample; None
+    for the other rows. Only the trials with such a row are looked at."""
+    n_trials, n_sensors = present.shape
+    out: list[tuple[bool, float] | None] = [None] * len(tr)
+    bad = np.flatnonzero(~np.isfinite(baseline))
+    if not bad.size:
+        return out
+    if isinstance(trial_labels, pd.MultiIndex):
+        session = pd.factorize(trial_labels.get_level_values(0))[0]
+        first_of = np.searchsorted(session, session, side="left")  # codes sorted by session
+    else:
+        first_of = np.zeros(n_trials, np.int64)
+    rows = np.isin(trial, np.unique(tr[bad])) & np.isfinite(value)
+    first = np.full(n_trials * n_sensors, np.iinfo(np.int64).max)
+    np.minimum.at(first, trial[rows] * n_sensors + sensor[rows], tick[rows])
+    first = first.reshape(n_trials, n_sensors)
+    for i in bad:
+        k, s = int(tr[i]), int(se[i])
+        cols = slice(None) if s == n_sensors else slice(s, s + 1)  # the room: every sensor
+        earlier = bool(present[first_of[k]:k, cols].any())
+        out[i] = (earlier, float(first[k, cols].min()) * period_s)
+    return out
 
 
 def _check(pm: pd.DataFrame, size: str) -> None:
@@ -207,8 +276,18 @@ def _scatter(pos: np.ndarray, value: np.ndarray, total: int) -> np.ndarray:
 
 
 def _room_mean(sensors: np.ndarray) -> np.ndarray:
-    """Mean over axis 1 of the sensors with a value; NaN where none has one."""
+    """Mean over axis 1 of the sensors with a value; NaN where none has one. A sensor's lone
+    empty grid cell between two samples (a clock a little slower than the grid, such as an
+    SPS30 logging every 1.02 s) counts as the mean of its neighbours, so that the room mean
+    does not jump to the other sensors' mean there."""
     ok = np.isfinite(sensors)
+    if not ok.all() and sensors.shape[-1] > 2:
+        mid, left, right = sensors[..., 1:-1], sensors[..., :-2], sensors[..., 2:]
+        lone = ~ok[..., 1:-1] & ok[..., :-2] & ok[..., 2:]
+        if lone.any():
+            sensors = sensors.copy()
+            sensors[..., 1:-1] = np.where(lone, 0.5 * (left + right), mid)
+            ok = np.isfinite(sensors)
     count = ok.sum(axis=1)
     total = np.where(ok, sensors, 0.0).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -216,4 +295,4 @@ def _room_mean(sensors: np.ndarray) -> np.ndarray:
 
 
 def _empty(keys: list[str]) -> pd.DataFrame:
-    return pd.DataFrame({k: [] for k in (*keys, "sensor", *KEYS)})
+    return pd.DataFrame({k: [] for k in (*keys, "sensor", *KEYS, "reason")})

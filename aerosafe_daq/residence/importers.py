@@ -5,10 +5,11 @@
   sensor).
 - :func:`read_csv_log` reads a plain CSV log such as the robwiss chamber files
   (``time, mPM1.0 ... nPM10, typical``), mapping its column names to ours.
-- :func:`read_pm` picks by what the path is: ``.edf``, ``.csv``, our ``pm.parquet`` or a
-  session folder.
-- :func:`find_releases` finds where a log without events rises (a fill, a cough, a fog puff);
-  each release becomes a trial, with ``t`` in seconds from it.
+- :func:`read_pm` picks by what the path is: ``.edf``, ``.csv``, our ``pm.parquet``, a
+  session folder, or a folder of per-sensor logs (:mod:`aerosafe_daq.residence.logfolder`).
+- :func:`find_releases` finds where a log without events rises (a fill, a cough, a fog puff),
+  on the room's PM2.5 (:func:`~aerosafe_daq.residence.releases.room_curve`); each release
+  becomes a trial, with ``t`` in seconds from it.
 
 Every reader returns an :class:`ImportedLog` whose ``pm`` has the pm table's columns
 (``session, trial, sensor, time, t, pm1_0 ... typical_size``; ug/m3, #/cm3, um; ``time`` UTC;
@@ -30,9 +31,11 @@ from ..devices.base import PM_FIELDS
 from ..errors import AerosafeError
 from ..recording.export import PM_TABLE
 from ..recording.reader import Session, SessionError
+from .releases import find_releases, room_curve
 
 PM_COLUMNS = tuple(PM_TABLE.names)
 _MASS = ("pm1_0", "pm2_5", "pm4_0", "pm10")
+_SESSION_MARKS = ("pm.parquet", "session.json", "recording.mcap")  # what a session folder has
 _SIZES = {0.5: "0_5", 1.0: "1_0", 2.5: "2_5", 4.0: "4_0", 10.0: "10"}
 _MASS_PREFIXES = {"pm", "mpm", "mc", "massconc", "masscon", "massconcentration", "pmmass"}
 _NUMBER_PREFIXES = {"npm", "nc", "numbconc", "numconc", "numberconcentration", "pn", "pmnum"}
@@ -55,76 +58,21 @@ class LogImportError(AerosafeError, ValueError):
 class ImportedLog:
     """One imported PM log: ``pm`` in the pm table's columns, the sensors' serial numbers
     (empty when the file does not say), the file or folder read, and the release times found
-    (UTC timestamps, one per trial, in trial order)."""
+    (UTC timestamps, one per trial, in trial order).
+
+    ``next_release_s`` maps each trial whose window was ended by the next release found in
+    the log to that release's ``t`` (s from the trial's own release); empty for a session,
+    whose trials end where its protocol says. ``files`` maps each sensor of a log folder to
+    the file it came from.
+    """
 
     pm: pd.DataFrame
     serials: list[str]
     source: Path
     releases: list[pd.Timestamp]
     meta: dict[str, str] = field(default_factory=dict)
-
-
-def find_releases(t_s: np.ndarray, pm2_5: np.ndarray, *, pre_s: float = 120.0,
-                  level_s: float = 10.0, rise_window_s: float = 30.0, min_rise: float = 10.0,
-                  noise_factor: float = 5.0, rearm_fraction: float = 0.8,
-                  min_gap_s: float = 120.0) -> np.ndarray:
-    """Indices of the samples where releases start, for a log that records none (ug/m3, s).
-
-    The rule. At sample ``i`` the level is the median over ``(t_i - level_s, t_i]``, the noise
-    ``sd = 1.4826 MAD(diff x) / sqrt 2`` over the pre-window ``(t_i - pre_s, t_i]`` (first
-    differences, so a slow decay or drift does not count as noise), and the rise the median
-    over ``(t_i, t_i + rise_window_s]`` minus the level. Sample ``i`` opens a release when the
-    rise exceeds ``threshold = max(min_rise, noise_factor * sd)``; the release is the last
-    sample before the first one above ``level + threshold`` (the sample before the rise).
-    The medians want a rise that lasts half the look-ahead, so a spike does not count.
-    A later release needs ``min_gap_s`` since the previous one and the previous one's excess
-    (over its level) to have fallen below ``rearm_fraction`` of its highest value since: a
-    climb that pauses and goes on (a nebuliser's uneven output) stays one release, a second
-    fill after a decay is another. At the start of a log the windows hold what there is.
-
-    Tuned on the robwiss SPS30 chamber logs (1 Hz): each nebuliser fill is found, the second
-    fills of the 2022-08-09 a and b runs too, and neither noise, nor a purifier switching on,
-    nor the pauses inside a fill count.
-    """
-    t = np.asarray(t_s, dtype=float)
-    x = np.asarray(pm2_5, dtype=float)
-    if t.shape != x.shape or t.ndim != 1:
-        raise ValueError("t_s and pm2_5 must be 1-D arrays of the same length")
-    ok = np.isfinite(t) & np.isfinite(x)
-    index = np.flatnonzero(ok)
-    if index.size < 3:
-        return np.array([], dtype=int)
-    t, x = t[ok], x[ok]
-    past = pd.Series(x, index=pd.to_timedelta(t - t[0], unit="s"))
-    level = past.rolling(pd.Timedelta(seconds=level_s), min_periods=1).median().to_numpy()
-    steps = past.diff()
-    sd = (steps.rolling(pd.Timedelta(seconds=pre_s), min_periods=1).apply(_mad, raw=True)
-          .fillna(0.0).to_numpy() * 1.4826 / np.sqrt(2))
-    ahead = pd.Series(x[::-1], index=pd.to_timedelta(t[-1] - t[::-1], unit="s"))
-    future = (ahead.rolling(pd.Timedelta(seconds=rise_window_s), closed="left", min_periods=3)
-              .median().to_numpy()[::-1])
-    threshold = np.maximum(min_rise, noise_factor * sd)
-    candidate = np.flatnonzero(future - level > threshold)
-    releases: list[int] = []
-    pos = 0
-    while pos < candidate.size:
-        i = int(candidate[pos])
-        above = np.flatnonzero(x[i + 1:] - level[i] > threshold[i])
-        start = i + int(above[0]) if above.size else i
-        releases.append(start)
-        base, peak = level[start], np.maximum.accumulate(x[start:])
-        armed = np.flatnonzero((t[start:] >= t[start] + min_gap_s)
-                               & (peak - base > threshold[i])
-                               & (level[start:] - base <= rearm_fraction * (peak - base)))
-        if not armed.size:
-            break
-        pos = int(np.searchsorted(candidate, start + int(armed[0]), side="left"))
-    return index[np.array(releases, dtype=int)]
-
-
-def _mad(values: np.ndarray) -> float:
-    values = values[np.isfinite(values)]
-    return float(np.median(np.abs(values - np.median(values)))) if values.size else 0.0
+    next_release_s: dict[int, float] = field(default_factory=dict)
+    files: dict[str, Path] = field(default_factory=dict)
 
 
 def read_edf(path: str | Path, **release_options) -> ImportedLog:
@@ -137,6 +85,14 @@ def read_edf(path: str | Path, **release_options) -> ImportedLog:
     Releases are found on PM2.5 (the mean over sensors) with :func:`find_releases`, to which
     ``release_options`` go.
     """
+    path = Path(path)
+    samples, serials, meta = edf_samples(path)
+    return import_samples(samples, path, serials=serials, meta=meta, **release_options)
+
+
+def edf_samples(path: str | Path) -> tuple[pd.DataFrame, list[str], dict[str, str]]:
+    """The samples of an EDF log before any release is looked for (``sensor, time`` and the
+    PM fields, one ``sensor`` per serial), its serials and its ``# Key=Value`` header."""
     path = Path(path)
     lines = _read_lines(path)
     meta: dict[str, str] = {}
@@ -188,7 +144,7 @@ def read_edf(path: str | Path, **release_options) -> ImportedLog:
     for sid in meta.get("SensorId", "").replace(";", ",").split(","):
         if sid.strip() and sid.strip() not in serials:
             serials.append(sid.strip())
-    return _as_log(pd.concat(frames, ignore_index=True), path, serials, meta, release_options)
+    return pd.concat(frames, ignore_index=True), serials, meta
 
 
 def read_csv_log(path: str | Path, *, start: pd.Timestamp | str | None = None,
@@ -210,6 +166,13 @@ def read_csv_log(path: str | Path, *, start: pd.Timestamp | str | None = None,
     timestamps are right in date and relative time but not in time of day), else
     1970-01-01 UTC.
     """
+    path = Path(path)
+    return import_samples(csv_samples(path, start=start), path, **release_options)
+
+
+def csv_samples(path: str | Path, *, start: pd.Timestamp | str | None = None) -> pd.DataFrame:
+    """The samples of a CSV log before any release is looked for (``sensor`` ``"sps30"``,
+    ``time`` and the PM fields), read as :func:`read_csv_log` says."""
     path = Path(path)
     _read_lines(path, check_only=True)
     try:
@@ -236,18 +199,37 @@ def read_csv_log(path: str | Path, *, start: pd.Timestamp | str | None = None,
         if "nm" in mapping["typical_size"].lower() or np.nanmedian(size) > 20:
             values["typical_size"] = size / 1000.0
     time = _csv_time(table, path, start)
-    return _as_log(_frame(values, time, "sps30"), path, [], {}, release_options)
+    return _frame(values, time, "sps30")
+
+
+def log_samples(path: str | Path) -> tuple[pd.DataFrame, list[str], dict[str, str]]:
+    """The samples of one ``.edf`` or ``.csv`` log before any release is looked for, its
+    serials and its header (:func:`edf_samples`, :func:`csv_samples`)."""
+    path = Path(path)
+    if path.suffix.lower() == ".edf" or _looks_like_edf(path):
+        return edf_samples(path)
+    return csv_samples(path), [], {}
 
 
 def read_pm(path: str | Path, **release_options) -> ImportedLog:
-    """Read a PM log of any kind we know: a session folder (its ``pm.parquet``), a Parquet
-    file in the pm table's schema, a ControlCenter ``.edf`` or a ``.csv``.
+    """Read a PM log of any kind we know: a session folder (its ``pm.parquet``), a folder of
+    per-sensor ``.edf`` / ``.csv`` logs (:func:`~aerosafe_daq.residence.logfolder.read_log_folder`),
+    a Parquet file in the pm table's schema, a ControlCenter ``.edf`` or a ``.csv``.
 
     Sessions and our Parquet keep their trials and ``t``; ``releases`` are then each trial's
-    ``time - t``. EDF and CSV logs get their trials from :func:`find_releases`.
+    ``time - t``. EDF and CSV logs and log folders get their trials from
+    :func:`find_releases`.
     """
+    from .logfolder import is_log_folder, read_log_folder  # it builds on this module
+
     path = Path(path)
     if path.is_dir():
+        if is_log_folder(path):
+            return read_log_folder(path, **release_options)
+        if not any((path / name).exists() for name in _SESSION_MARKS):
+            raise LogImportError(f"{path / 'pm.parquet'}: missing, and no .edf or .csv log in "
+                                 f"{path}: give a session folder, or a folder of per-sensor "
+                                 "logs (one .edf or .csv file a sensor)")
         try:
             pm = Session(path).pm
         except SessionError as exc:
@@ -389,12 +371,15 @@ def _frame(values: dict[str, np.ndarray], time: pd.DatetimeIndex, sensor: str) -
     return frame
 
 
-def _as_log(samples: pd.DataFrame, path: Path, serials: list[str], meta: dict[str, str],
-            release_options: dict) -> ImportedLog:
-    """Find releases on the sensors' mean PM2.5 and cut the samples into trials."""
+def import_samples(samples: pd.DataFrame, source: Path, *, session: str | None = None,
+                   serials: list[str] | None = None, meta: dict[str, str] | None = None,
+                   files: dict[str, Path] | None = None, **release_options) -> ImportedLog:
+    """Samples read from logs (``sensor, time`` and the PM fields) as an :class:`ImportedLog`:
+    releases found on the room's PM2.5 (:mod:`~aerosafe_daq.residence.releases`, to which
+    ``release_options`` go) and the samples cut into trials; ``session`` defaults to the
+    source's stem."""
     samples = samples.dropna(subset=["time"]).sort_values(["time", "sensor"], kind="stable")
-    signal = next((k for k in _MASS if samples[k].notna().any()), "pm2_5")
-    curve = samples.groupby("time", sort=True)[signal].mean()
+    curve = room_curve(samples)
     seconds = (curve.index - curve.index[0]).total_seconds().to_numpy() if len(curve) else []
     found = find_releases(np.asarray(seconds), curve.to_numpy(), **release_options)
     releases = [curve.index[i] for i in found]
@@ -410,18 +395,20 @@ def _as_log(samples: pd.DataFrame, path: Path, serials: list[str], meta: dict[st
         keep = trial >= 0
         samples, trial = samples[keep], trial[keep]
         released = pd.DatetimeIndex(releases).as_unit("ns").asi8[trial]
-        t = (samples["time"].astype("int64").to_numpy() - released) / 1e9
+        t = (samples["time"].dt.as_unit("ns").astype("int64").to_numpy() - released) / 1e9
     else:
         trial = np.zeros(len(samples), dtype=int)
         t = np.full(len(samples), np.nan)
-    pm = pd.DataFrame({"session": path.stem, "trial": trial.astype("int64"),
+    pm = pd.DataFrame({"session": session or source.stem, "trial": trial.astype("int64"),
                        "sensor": samples["sensor"].to_numpy(),
                        "time": samples["time"].to_numpy(), "t": t})
     pm["time"] = pd.to_datetime(pm["time"], utc=True)
     for name in PM_FIELDS:
         pm[name] = samples[name].to_numpy(dtype=float)
-    return ImportedLog(pm[list(PM_COLUMNS)].reset_index(drop=True), serials, path,
-                       releases, meta)
+    following = {k: (after - before).total_seconds()
+                 for k, (before, after) in enumerate(zip(releases, releases[1:], strict=False))}
+    return ImportedLog(pm[list(PM_COLUMNS)].reset_index(drop=True), list(serials or []),
+                       source, releases, dict(meta or {}), following, dict(files or {}))
 
 
 def _from_table(pm: pd.DataFrame, path: Path) -> ImportedLog:

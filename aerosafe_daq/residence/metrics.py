@@ -40,7 +40,10 @@ Definitions (``e = c - baseline`` is the excess):
   ``"peak"``: when the sensor range holds fewer than 5 points (a peak below or barely into it),
   the excess from ``0.8 * (peak - baseline)`` down to ``max(5 * delta, 0.1 * (peak - baseline))``;
   ``"none"``: fewer than 5 points there too, and ``decay_per_h`` is NaN.
-  ``fit_points`` is the number of samples in the fit.
+  ``fit_points`` is the number of samples in the fit. A curve without a baseline (no sample
+  before ``t = 0``) gets the sensor-range fit of ``ln(c)``, its baseline taken as 0 (small
+  beside 100 ug/m3 in a room that was clean before the release, as in ``fit_decay``); the
+  peak range needs the baseline and is not tried for it.
 """
 
 from __future__ import annotations
@@ -134,10 +137,9 @@ def _block_metrics(t: np.ndarray, c: np.ndarray, params: ResidenceParams) -> dic
                                       gap_free=bool(complete.all()))
     returned &= has & np.isfinite(baseline)
 
-    area, moment = _integrals(ta, np.maximum(ca, baseline[:, None]), complete)  # NaN stays NaN
-    w = _trapezoid_weights(ta)
-    area -= baseline * w.sum()
-    moment -= baseline * (w @ ta)
+    area, moment, span, span_t = _integrals(ta, np.maximum(ca, baseline[:, None]), complete)
+    area -= baseline * span  # NaN stays NaN; a row with a gap takes off its own span only
+    moment -= baseline * span_t
     peak_excess = peak - baseline
     with np.errstate(invalid="ignore", divide="ignore"):
         t_mean = np.where(area > 0, moment / area, np.nan)
@@ -317,20 +319,26 @@ def _gappy_weights(t: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 
 def _integrals(t: np.ndarray, f: np.ndarray, complete: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """Trapezoid integrals over ``t`` of each row of ``f`` and of ``t * f``, across gaps."""
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Trapezoid integrals over ``t`` of each row of ``f`` and of ``t * f``, across gaps, and
+    those of 1 and ``t`` over the same samples (the span a row with a gap covers: from its
+    first valid sample to its last, not the whole ``t``)."""
     w = _trapezoid_weights(t)
     both = np.stack([w, w * t], axis=1)  # one pass over f for both integrals
     first, second = (f @ both).T.copy()  # a row with a gap comes out NaN: done again below
+    span, span_t = np.full(f.shape[0], w.sum()), np.full(f.shape[0], w @ t)
     if complete.all():
-        return first, second
+        return first, second, span, span_t
     gappy = ~complete
     sub = f[gappy]
     valid = np.isfinite(sub)
-    weighted = _gappy_weights(t, valid) * np.where(valid, sub, 0.0)
+    weights = _gappy_weights(t, valid)
+    weighted = weights * np.where(valid, sub, 0.0)
     first[gappy] = weighted.sum(axis=1)
     second[gappy] = weighted @ t
-    return first, second
+    span[gappy] = weights.sum(axis=1)
+    span_t[gappy] = weights @ t
+    return first, second, span, span_t
 
 
 def _cumulative_integral(t: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -406,10 +414,12 @@ def _decay(t, c, j0, ip, baseline, peak_excess, delta, params: ResidenceParams):
     """The decay rate of each row; ``c`` is the whole contiguous block and ``t``, ``ip`` count
     from its column ``j0`` (the release)."""
     m = c.shape[0]
+    # without a baseline the sensor range fits ln(c): its baseline, unknown, is taken as 0
+    base = np.where(np.isfinite(baseline), baseline, 0.0)
     # the reading in the sensor range and above the baseline (so the log is defined)
-    lower = np.fmax(np.full(m, params.fit_lower), np.nextafter(baseline, np.inf))
+    lower = np.fmax(np.full(m, params.fit_lower), np.nextafter(base, np.inf))
     use, a, b = _fit_window(c[:, j0:], ip, lower, np.full(m, params.fit_upper))
-    slope, points = _log_slope(t[a:b], c, j0 + a, baseline, use)
+    slope, points = _log_slope(t[a:b], c, j0 + a, base, use)
     use_sensor = points >= MIN_FIT_POINTS
     if not use_sensor.all():
         rows = ~use_sensor

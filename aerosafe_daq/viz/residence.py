@@ -1,9 +1,10 @@
 """The residence-time report: one PNG per trial and a Markdown summary (``aerosafe report``).
 
 Each figure shows every sensor's curve against time from the cough (log scale), the room
-mean in black, the band ``baseline +- delta`` of the room mean that the MRT waits for, and a
-marker at each curve's MRT. ``report.md`` tabulates the room-mean figures of every trial and
-links the figures.
+mean in black, the band ``baseline +- delta`` of the room mean that the MRT waits for (none
+when the room has no baseline window), and a marker at each curve's MRT. ``report.md``
+tabulates the room-mean figures of every trial, with why a trial did not return, and links
+the figures.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def write_report(pm: pd.DataFrame, result: pd.DataFrame, folder: Path, *,
             _mark(ax, metrics, sensor, curve, size, line.get_color())
         mean = rows.assign(t=rows["t"].round()).groupby("t")[size].mean()
         ax.plot(mean.index, mean.values, color="black", lw=2.0, label="room mean")
-        if "room" in metrics.index:
+        if "room" in metrics.index and math.isfinite(metrics.loc["room", "baseline"]):
             room = metrics.loc["room"]
             delta = (float(room["delta"]) if "delta" in metrics.columns  # the analysis's own
                      else max(delta_sd * float(room["noise"]), delta_floor))
@@ -77,8 +78,9 @@ def _markdown(result: pd.DataFrame, folder: Path, figures: list[Path]) -> Path:
              "|---" * (len(COLUMNS) + 2) + "|"]
     for r in room.itertuples():
         cells = [fmt_number(getattr(r, name), digits) for name, _, digits in COLUMNS]
+        why = getattr(r, "reason", "")
         lines.append(f"| {r.trial} | " + " | ".join(cells) +
-                     f" | {'yes' if r.returned else 'no'} |")
+                     f" | {'yes' if r.returned else 'no'}{f': {why}' if why else ''} |")
     lines += ["", *[f"![trial figure]({p.name})" for p in figures]]
     path = folder / "report.md"
     path.write_text("\n".join(lines) + "\n")
