@@ -8,12 +8,34 @@ them built from scratch. Beside it, in the same run, the naive twin of REFERENCE
 slicing, at the advective time-step limit, on the same flow field. Then how the cost grows
 at 0.2 / 0.1 / 0.05 m, and the peak memory of the default-resolution run.
 
-Prints one JSON object. Target (issue: the simulated testbed): >= 300x real time at 0.1 m,
-peak memory under 1 GB.
+Then what each piece of the twin's physics costs, at 0.1 m with the flow cached: the same
+trial with everything on and with each piece switched off in turn (best of ``--repeats``
+runs of each, interleaved so a busy machine slows them alike):
+
+- the travelling cough puff (``PuffTrack.advance`` answers False: the puff is handed to the
+  flow where the mouth leaves it);
+- room-scale eddy mixing (``World.mixing_per_s`` set to 0 after each configuration; the
+  mixing arithmetic of ``World._step`` still runs then, so its own cost is also timed on
+  the trial's tracer array, ``arithmetic_share``);
+- the AC's own sinks (``World._ac_take`` None after each configuration);
+- the size-sectioned aerosol: the time spent inside ``Aerosol.per_particle`` and
+  ``Aerosol.sections`` (a counter and timer around them, no profiler), checked against a
+  loop of ``per_particle`` calls timed alone.
+
+Each piece's ``cost_share`` is the share of the all-on trial's time it takes,
+``x_real_time_without`` the speed with it off. ``--quick`` times the pieces only (no naive
+twin, no other resolutions) with two repeats.
+
+Prints one JSON object. Target (issue: the twin's physics): >= 1,000x real time at 0.1 m with
+the flow cached (2,189x before this physics), peak memory under 1 GB; ``meets_target`` takes
+the best of the all-on runs (``physics_costs.all_on``), ``default`` is a single run.
 """
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import functools
 import json
 import resource
 import sys
@@ -35,11 +57,16 @@ from aerosafe_daq.protocol.plan import (  # noqa: E402
     Trial,
 )
 from aerosafe_daq.sim import world as world_module  # noqa: E402
+from aerosafe_daq.sim.aerosol import Aerosol  # noqa: E402
 from aerosafe_daq.sim.flow import solve_flow  # noqa: E402
+from aerosafe_daq.sim.sources import PuffTrack  # noqa: E402
 from aerosafe_daq.sim.trial import run_trial  # noqa: E402
 from aerosafe_daq.sim.world import World  # noqa: E402
 
-TARGET = 300.0
+TARGET = 1000.0
+BEFORE_PHYSICS = 2189.0
+"""x real time at 0.1 m with the flow cached before the travelling puff, eddy mixing, the
+AC's sinks and the sectioned aerosol (the issue's figure)."""
 TRIAL_S = 17 * 60
 TESTBED = load_testbed(ROOT / "protocols" / "testbeds" / "chamber-3x3.yaml")
 
@@ -117,24 +144,185 @@ def _naive_step(c, ux, uy, uz, courant, diffusion):
     return out
 
 
+# ---- what each piece of the physics costs ---------------------------------------------------
+@contextlib.contextmanager
+def _patched(owner, name: str, replacement):
+    original = getattr(owner, name)
+    setattr(owner, name, replacement(original))
+    try:
+        yield
+    finally:
+        setattr(owner, name, original)
+
+
+def _after(method, **attributes):
+    """``method`` followed by setting ``attributes`` on the world (after each configuration)."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        out = method(self, *args, **kwargs)
+        for key, value in attributes.items():
+            setattr(self, key, value)
+        return out
+
+    return wrapper
+
+
+PIECES = {
+    "travelling cough puff": lambda: _patched(
+        PuffTrack, "advance", lambda _original: lambda self, *a, **k: False),
+    "room-scale eddy mixing": lambda: _patched(
+        World, "_mixing", lambda original: _after(original, mixing_per_s=0.0)),
+    "AC's own sinks": lambda: _patched(  # the share it takes per voxel (older: keeps)
+        World, "_local_sinks", lambda original: _after(original, _ac_take=None,
+                                                       _ac_keep=None)),
+}
+
+
+def _ac_sinks_active(world: World) -> bool:
+    return any(getattr(world, name, None) is not None for name in ("_ac_take", "_ac_keep"))
+
+
+class _Stopwatch:
+    """Calls of and seconds inside the wrapped methods, outermost calls only (``per_particle``
+    calls ``sections``)."""
+
+    def __init__(self) -> None:
+        self.calls: dict[str, int] = {}
+        self.seconds = 0.0
+        self._depth = 0
+
+    def wrap(self, method):
+        name = method.__name__
+        self.calls[name] = 0
+
+        @functools.wraps(method)
+        def wrapper(*args, **kwargs):
+            if self._depth:
+                return method(*args, **kwargs)
+            self.calls[name] += 1
+            self._depth += 1
+            began = time.perf_counter()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                self.seconds += time.perf_counter() - began
+                self._depth -= 1
+
+        return wrapper
+
+
+def _warm_trial() -> tuple[float, World]:
+    """Seconds of the trial at 0.1 m on a fresh world, its configurations' flow cached."""
+    world = World(TESTBED, resolution_m=0.1)
+    start = time.perf_counter()
+    run_trial(world, the_trial())
+    return time.perf_counter() - start, world
+
+
+def _per_particle_loop(calls: int = 2000) -> float:
+    """Seconds per ``per_particle`` call as the sensors' reads make it (a fresh release)."""
+    aerosol = World(TESTBED, resolution_m=0.1).aerosol
+    ages = np.linspace(1.0, 900.0, calls)
+    start = time.perf_counter()
+    for age in ages:
+        aerosol.per_particle(float(age), 2.0)
+    return (time.perf_counter() - start) / calls
+
+
+def _mixing_arithmetic_s(world: World, steps: int, repeats: int = 3) -> float:
+    """The eddy-mixing update of ``World._step`` on one settled tracer, ``steps`` times."""
+    part = np.full((world.room.n, 1), 1.0 / world.room.n)
+    mixed = 1 - np.exp(-world.mixing_per_s * world.dt_s)
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(steps):
+            part = (1 - mixed) * part + mixed * np.outer(world._fluid_share, part.sum(axis=0))
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def physics_costs(repeats: int) -> dict:
+    """The trial with everything on and with each piece off, best of ``repeats`` each."""
+    trial = the_trial()
+    simulated = trial.baseline_s + trial.cough.fog_s + trial.record_s
+    world_module._CACHE.clear()
+    _, world = _warm_trial()  # builds (caches) the trial's configurations
+    on = {"ac_sinks_active": _ac_sinks_active(world),
+          "mixing_per_s": round(world.mixing_per_s, 5),
+          "turbulence_m_per_s": round(world.turbulence_m_per_s, 4),
+          "aerosol": world.aerosol.name}
+    best = dict.fromkeys(["all on", *PIECES], np.inf)
+    for _ in range(repeats):
+        best["all on"] = min(best["all on"], _warm_trial()[0])
+        for piece, switch_off in PIECES.items():
+            with switch_off():
+                best[piece] = min(best[piece], _warm_trial()[0])
+    timed, inside, calls = np.inf, 0.0, {}
+    for _ in range(repeats):
+        stopwatch = _Stopwatch()
+        with _patched(Aerosol, "per_particle", stopwatch.wrap), \
+                _patched(Aerosol, "sections", stopwatch.wrap):
+            seconds = _warm_trial()[0]
+        if seconds < timed:
+            timed, inside, calls = seconds, stopwatch.seconds, stopwatch.calls
+    loop_s = _per_particle_loop()
+    all_on = best["all on"]
+    pieces = [{"piece": piece, "x_real_time_without": round(simulated / best[piece], 1),
+               "cost_share": round((all_on - best[piece]) / all_on, 3)} for piece in PIECES]
+    steps = int(trial.record_s / world.dt_s)
+    pieces[1]["arithmetic_share"] = round(_mixing_arithmetic_s(world, steps) / all_on, 3)
+    pieces.append({
+        "piece": "size-sectioned aerosol",
+        "x_real_time_without": round(simulated / (timed - inside), 1),
+        "cost_share": round(inside / timed, 3),
+        "calls_per_trial": calls,  # "sections": outside per_particle (merging pools)
+        "us_per_per_particle_call_in_the_trial": round(
+            inside / max(calls["per_particle"], 1) * 1e6, 1),
+        "us_per_per_particle_call_in_a_loop": round(loop_s * 1e6, 1),
+        "loop_estimate_share": round(calls["per_particle"] * loop_s / all_on, 3),
+    })
+    return {"resolution_m": 0.1, "flow_cached": True, "repeats": repeats,
+            "simulated_s": simulated, "all_on": on | {
+                "trial_s": round(all_on, 3), "x_real_time": round(simulated / all_on, 1)},
+            "pieces": pieces}
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="the pieces' costs only, two repeats")
+    parser.add_argument("--repeats", type=int, default=None,
+                        help="runs of each variant of the pieces' trial (default 5)")
+    args = parser.parse_args()
+    repeats = args.repeats or (2 if args.quick else 5)
     default, world = timed_trial(0.1)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    naive = naive_speed(world)
-    scaling = [timed_trial(0.2)[0], default, timed_trial(0.05, record_s=3 * 60)[0]]
+    physics = physics_costs(repeats)
     result = {
         "benchmark": "sim-trial",
+        "quick": args.quick,
         "trial": "17 min (2 min baseline + 15 min), AC on low, Core 200S at fan 3",
         "default": default,
-        "naive_explicit_upwind": naive,
-        "speedup_vs_naive": round(default["x_real_time"] / naive["x_real_time"], 1),
-        "by_resolution": [{k: r[k] for k in ("resolution_m", "voxels", "step_s",
-                                             "nonzeros_per_voxel", "operator_mb",
-                                             "x_real_time", "x_real_time_with_build")}
-                          for r in scaling],
+    }
+    if not args.quick:
+        naive = naive_speed(world)
+        scaling = [timed_trial(0.2)[0], default, timed_trial(0.05, record_s=3 * 60)[0]]
+        result |= {
+            "naive_explicit_upwind": naive,
+            "speedup_vs_naive": round(default["x_real_time"] / naive["x_real_time"], 1),
+            "by_resolution": [{k: r[k] for k in ("resolution_m", "voxels", "step_s",
+                                                 "nonzeros_per_voxel", "operator_mb",
+                                                 "x_real_time", "x_real_time_with_build")}
+                              for r in scaling],
+        }
+    result |= {
+        "physics_costs": physics,
         "peak_memory_mb_at_default": round(peak_mb, 1),
         "target_x_real_time": TARGET,
-        "meets_target": default["x_real_time"] >= TARGET and peak_mb < 1024,
+        "x_real_time_before_this_physics": BEFORE_PHYSICS,
+        "meets_target": physics["all_on"]["x_real_time"] >= TARGET and peak_mb < 1024,
     }
     print(json.dumps(result, indent=2))
 
