@@ -6,7 +6,7 @@ devices: devices/sim.yaml
 seed: 1
 defaults:
   baseline: 30 s
-  record: 3 min
+  record: 6 min
   settle: {until: baseline, within: 3 ug/m3, hold: 10 s, timeout: 2 min}
   cough: {count: 1, duration: 0.95 s, fog: 3 s}
 trials:

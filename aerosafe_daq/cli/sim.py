@@ -19,6 +19,9 @@ DEFAULT_TESTBED = Path("protocols/testbeds/chamber-3x3.yaml")
 
 
 def register(root: typer.Typer) -> None:
+    from . import calibrate
+
+    calibrate.register(app)
     root.add_typer(app, name="sim")
 
 
@@ -36,19 +39,31 @@ def trial(
     layout: str = typer.Option("base", help="Furniture layout of the testbed."),
     resolution: float = typer.Option(0.1, help="Voxel size (m)."),
     seed: int = typer.Option(0, help="Seed of the sensors' noise."),
+    aerosol: str | None = typer.Option(
+        None, help="fog, salt, respiratory or an aerosol YAML file (default: the testbed's)."),
+    calibration: Path | None = typer.Option(
+        None, help="Twin calibration file (aerosafe sim calibrate; default: the testbed's)."),
+    fog: float = typer.Option(3.0, help="Seconds the fog machine (or nebuliser) loads the "
+                              "release: its mass."),
     plot: Path | None = typer.Option(None, help="Also draw the sensors' PM2.5 (PNG)."),
 ) -> None:
     """Simulate one trial and write its PM table: a row per sensor per second."""
     with reporting():
         bed = load_testbed(testbed)
+        if not 0 < fog <= 600:
+            raise ArgumentError(f"--fog {fog:g} s: use more than 0 and at most 600 s")
         conditions = _conditions(bed, cough_cell, orientation, ac, purifier, purifier_model,
-                                 baseline, record, layout)
+                                 baseline, record, layout, fog)
         if not 0.02 <= resolution <= 0.5:
             raise ArgumentError(f"--resolution {resolution} m: use 0.02 to 0.5 m")
+        if calibration is not None and not calibration.is_file():
+            raise ArgumentError(f"--calibration {calibration}: no such file")
         from ..sim.trial import room_mean, run_trial
         from ..sim.world import World
 
-        frame = run_trial(World(bed, resolution_m=resolution, seed=seed), conditions)
+        world = World.for_testbed(bed, aerosol=aerosol, calibration=calibration,
+                                  resolution_m=resolution, seed=seed)
+        frame = run_trial(world, conditions)
         out.parent.mkdir(parents=True, exist_ok=True)
         temporary = out.with_name(f".{out.name}.tmp")
         frame.to_parquet(temporary, index=False)
@@ -89,7 +104,8 @@ def sps30(
 
 
 def _conditions(bed: Testbed, cough_cell: str, orientation: str, ac: str, purifier: str,
-                model_name: str, baseline: float, record: float, layout: str) -> Trial:
+                model_name: str, baseline: float, record: float, layout: str,
+                fog_s: float = 3.0) -> Trial:
     cell, heading = parse_cough(bed, cough_cell, orientation, layout)
     for name, value in (("--baseline", baseline), ("--record", record)):
         if not value > 0:
@@ -98,7 +114,7 @@ def _conditions(bed: Testbed, cough_cell: str, orientation: str, ac: str, purifi
     purifier_state = _purifier(bed, purifier, model_name, cell, layout)
     return Trial(index=0, entry=0, repeat=0, cough_cell=cell, orientation=heading,
                  ac=ac_state, purifier=purifier_state,
-                 cough=CoughSequence(1, 60.0, 0.95, 3.0), baseline_s=baseline,
+                 cough=CoughSequence(1, 60.0, 0.95, fog_s), baseline_s=baseline,
                  record_s=record, settle=SettleRule("none"), layout=layout)
 
 

@@ -58,6 +58,9 @@ class AcUnit(Model):
     locations: Annotated[dict[str, AcPlacement], Field(min_length=1)]
     location: str | None = None
     """Where the unit stands unless a trial moves it; defaults to the first of ``locations``."""
+    filter_efficiency: Annotated[float, Field(ge=0, le=1)] | None = None
+    """Share of the particles its coil and filter take from the air it draws in (a plain
+    mixing fan: 0); unset, the simulated testbed's prior (``ac_filter_efficiency``)."""
 
     @property
     def default_location(self) -> str:

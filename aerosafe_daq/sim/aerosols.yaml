@@ -16,8 +16,8 @@ fog:
   gsd: 1.6
   density_g_cm3: 1.05
   deposition_per_h: [0.3, 0.4, 1.0, 1.5, 4.0]
-  volatile_fraction: 0.8
-  evaporation_s: 60
+  volatile_fraction: 0.99
+  evaporation_s: 40
   sps30_response: [1.0, 1.0, 1.0, 1.0, 1.0]
 salt:
   description: >-

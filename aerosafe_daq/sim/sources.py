@@ -12,7 +12,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import pi, sqrt
+from math import pi
 
 import numpy as np
 
@@ -134,6 +134,8 @@ class PuffTrack:
     impulse: float
     coefficient: float
     exit_speed: float
+    radius0_m: float = 0.05
+    """Radius of the ball of air the cough blew out (``(3 V / 4 pi)^(1/3)``)."""
     centre_m: np.ndarray = None
     age_s: float = 0.0
     travelled_m: float = 0.0
@@ -152,7 +154,8 @@ class PuffTrack:
 
     @property
     def sigma_m(self) -> float:
-        return 0.5 * (sqrt(MOUTH_AREA_M2 / pi) + PUFF_GROWTH * self.travelled_m)
+        """Half the puff's radius: the ball of the air the cough blew, grown by entrainment."""
+        return 0.5 * (self.radius0_m + PUFF_GROWTH * self.travelled_m)
 
     def advance(self, dt: float, drift_m_per_s: np.ndarray, room: VoxelRoom,
                 stop_m_per_s: float) -> bool:
@@ -169,6 +172,14 @@ class PuffTrack:
             self.travelled_m += step
         return (not blocked) and self.speed() > stop_m_per_s and self.age_s < PUFF_MAX_S
 
+    def density_at(self, points: np.ndarray) -> np.ndarray:
+        """The cloud's share per m3 at ``points`` (n, 3): the Gaussian itself, so a sensor
+        the puff passes sees it whatever the voxel size (walls are left out: while a puff
+        travels it is clear of them by its width)."""
+        sigma = max(self.sigma_m, 1e-3)
+        r2 = ((np.asarray(points) - self.centre_m) ** 2).sum(axis=1)
+        return np.exp(-0.5 * r2 / sigma**2) / ((2 * pi) ** 1.5 * sigma**3)
+
     def distribution(self, room: VoxelRoom, centres: np.ndarray) -> np.ndarray:
         """The cloud over the air voxels, summing to one."""
         sigma = max(self.sigma_m, 0.5 * float(room.h.min()))
@@ -184,7 +195,7 @@ def start_puff(mouth_m: np.ndarray, heading: str, puff: Puff,
                reach_scale: float = 1.0) -> PuffTrack:
     return PuffTrack(np.asarray(mouth_m, float), np.asarray(DIRECTIONS[heading], float),
                      puff.impulse_m4_per_s, PUFF_COEFFICIENT * reach_scale,
-                     puff.exit_speed_m_per_s)
+                     puff.exit_speed_m_per_s, (3 * puff.volume_m3 / (4 * pi)) ** (1 / 3))
 
 
 def mouth_position(testbed: Testbed, cell: tuple[int, int], heading: str,

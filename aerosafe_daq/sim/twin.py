@@ -40,13 +40,15 @@ class Parameter:
 
 
 PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
-    Parameter("natural_mixing_m_s", 0.03, 0.005, 0.2, "m/s", True,
+    Parameter("natural_mixing_m_s", 0.05, 0.005, 0.3, "m/s", True,
               "Turbulent velocity of the room's air with nothing running (thermal plumes of "
               "people, sensors and walls). Sets how fast room-scale eddies mix it and the "
               "speed at which a cough's puff stops travelling."),
-    Parameter("jet_mixing", 1.0, 0.05, 5.0, "", True,
+    Parameter("jet_mixing", 0.3, 0.02, 5.0, "", True,
               "Share of the jets' kinetic energy (AC, purifier outlet) that drives "
-              "room-scale turbulence, u' = (jet_mixing * epsilon * L)^(1/3)."),
+              "room-scale turbulence, u' = (jet_mixing * epsilon * L)^(1/3); the rest is "
+              "spent in the jets' own region. 0.3 puts an AC-stirred room's u' at the "
+              "0.1-0.2 m/s of measured indoor air speeds."),
     Parameter("volatile_fraction", None, 0.0, 0.98, "", False,
               "Share of a fresh particle's mass that evaporates (default: the aerosol's)."),
     Parameter("evaporation_s", None, 2.0, 900.0, "s", True,
@@ -57,9 +59,10 @@ PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
     Parameter("deposition_turbulence", 0.5, 0.0, 3.0, "", False,
               "Deposition grows with the room's turbulence: still-air rate times "
               "(1 + deposition_turbulence * u' / 0.1 m/s)."),
-    Parameter("ac_filter_efficiency", 0.0, 0.0, 0.9, "", False,
+    Parameter("ac_filter_efficiency", None, 0.0, 0.9, "", False,
               "Share of the particles the AC's coil and filter take out of the air it draws "
-              "in (a recirculating mixing fan: 0)."),
+              "in (default: the testbed AC's filter_efficiency, else 0.1, a split unit's "
+              "coarse filter and wet coil for sub-micron particles; a mixing fan: 0)."),
     Parameter("ac_fresh_air_fraction", 0.0, 0.0, 1.0, "", False,
               "Share of the AC's flow that is outdoor air (exhausting as much of the room's)."),
     Parameter("cough_reach_scale", 1.0, 0.4, 2.5, "", True,
@@ -74,13 +77,13 @@ PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
 class TwinParameters:
     """One value per :data:`PARAMETERS` entry (None: the aerosol's own), plus sensor gains."""
 
-    natural_mixing_m_s: float = 0.03
-    jet_mixing: float = 1.0
+    natural_mixing_m_s: float = 0.05
+    jet_mixing: float = 0.3
     volatile_fraction: float | None = None
     evaporation_s: float | None = None
     deposition_scale: float = 1.0
     deposition_turbulence: float = 0.5
-    ac_filter_efficiency: float = 0.0
+    ac_filter_efficiency: float | None = None
     ac_fresh_air_fraction: float = 0.0
     cough_reach_scale: float = 1.0
     source_scale: float = 1.0
@@ -111,6 +114,7 @@ class TwinParameters:
 
 
 DEFAULTS = TwinParameters()
+AC_FILTER_PRIOR = 0.1
 
 
 def save_calibration(path: Path, params: TwinParameters, *, testbed: str,

@@ -47,7 +47,7 @@ from .sources import (
 )
 from .sps30 import Sps30Bank
 from .transport import DEFAULT_DIFFUSIVITY, Transport, build_transport, step_for
-from .twin import DEFAULTS, TwinParameters, load_calibration
+from .twin import AC_FILTER_PRIOR, DEFAULTS, TwinParameters, load_calibration
 
 COUGH_FLOW_M3_PER_S = 2.6e-3   # the emulator's compressor valve: 2.6 L/s
 FOG_OUTPUT_UG_PER_S = 1000.0   # aerosol the fog machine loads into the tube per second
@@ -180,7 +180,8 @@ class World:
         self._changes += 1
         self.room = VoxelRoom(self.testbed, self.resolution_m, self.layout)
         positions = [self.testbed.sensor_position_m(s) for s in self.testbed.sensors]
-        self._probe = self.room.probe(np.array(positions))
+        self._positions = np.array(positions, float)
+        self._probe = self.room.probe(self._positions)
         vents = []
         if self.ac.power:
             vents.append(ac_vent(self.testbed, self.ac.fan, self.ac.location))
@@ -219,20 +220,34 @@ class World:
         fluid = self.room.fluid.ravel()
         self._fluid_share = fluid / fluid.sum()
 
+    @property
+    def ac_filter_efficiency(self) -> float:
+        """The calibration's, else the testbed AC's, else the prior."""
+        if self.params.ac_filter_efficiency is not None:
+            return self.params.ac_filter_efficiency
+        unit = self.testbed.ac
+        if unit is not None and unit.filter_efficiency is not None:
+            return unit.filter_efficiency
+        return AC_FILTER_PRIOR
+
     def _local_sinks(self) -> None:
-        """The AC's own sinks (coil and filter, outdoor air), a share of each step kept per
-        voxel of its intake; None when it has none."""
-        self._ac_keep = None
+        """The AC's own sinks (coil and filter, outdoor air): each step they take the share
+        ``removal`` of the air its intake draws (``Q dt`` at the concentration of the voxels
+        it draws from), as the transport's mass fixer takes a purifier's (the whole field is
+        scaled, so the intake is not emptied by a filter that is really inside the unit).
+        ``_ac_take`` is that share per voxel; None when the AC removes nothing. Kept out of
+        the transport matrix, so a calibration that tries another efficiency does not
+        rebuild it."""
+        self._ac_take = None
         removal = self.params.ac_fresh_air_fraction + (
-            1 - self.params.ac_fresh_air_fraction) * self.params.ac_filter_efficiency
+            1 - self.params.ac_fresh_air_fraction) * self.ac_filter_efficiency
         if not (self.ac.power and removal > 0):
             return
         vent = ac_vent(self.testbed, self.ac.fan, self.ac.location)
         cells = self.room.region(vent.intake, vent.flow_m3_per_s * SINK_STEP_S)
-        keep = np.ones(self.room.n)
-        keep[cells] = 1 - removal * vent.flow_m3_per_s * self.dt_s / (
-            len(cells) * self.room.voxel_m3)
-        self._ac_keep = keep
+        take = np.zeros(self.room.n)
+        take[cells] = removal * vent.flow_m3_per_s * self.dt_s / (len(cells) * self.room.voxel_m3)
+        self._ac_take = take
 
     @_locked
     def set_ac(self, power: bool, fan: str | None = None, location: str | None = None) -> None:
@@ -374,11 +389,13 @@ class World:
         mixing, and the puffs that still travel laid where they have got to."""
         dt = self.dt_s
         tracers = self.transport.step(self.tracers)
-        if self._ac_keep is not None:
-            tracers *= self._ac_keep[:, None]
+        if self._ac_take is not None:
+            taken = np.einsum("i,i...->...", self._ac_take, self.tracers)
+            held = tracers.sum(axis=0)
+            tracers *= np.divide(held - taken, held, out=np.ones_like(held), where=held > 0)
         travelling = [k for k, r in enumerate(self.releases) if r.track is not None]
         mixed = 1 - np.exp(-self.mixing_per_s * dt)
-        if len(travelling) < len(self.releases):
+        if mixed > 0 and len(travelling) < len(self.releases):
             settled = np.ones(len(self.releases), bool)
             settled[travelling] = False
             part = tracers[:, settled] if travelling else tracers
@@ -444,7 +461,7 @@ class World:
             parts = release.aerosol.per_particle(np.inf, numbers=release.sections,
                                                  exposure_s=release.deposition_s)
         else:
-            age = self._t - release.time_s
+            age = max(self._t - release.time_s, 0.0)  # a puff released during this step
             scale = release.deposition_s / age if age > 0 else 1.0
             parts = release.aerosol.per_particle(age, scale)
         return tuple(release.count * response * part for part in parts)
@@ -499,6 +516,9 @@ class World:
         if self.tracers.size:
             share = self._probe @ self.tracers / self.room.voxel_m3  # (sensors, releases) 1/m3
             for k, release in enumerate(self.releases):
+                if release.track is not None:  # a puff smaller than a voxel: its own cloud
+                    share[:, k] = float(self.tracers[:, k].sum()) * release.track.density_at(
+                        self._positions)
                 rn, rm, rd = self._seen(release)
                 numbers = numbers + share[:, k, None] * rn[None, :] * 1e-6
                 mass = mass + share[:, k, None] * rm[None, :]

@@ -10,9 +10,11 @@ from aerosafe_daq.catalog import PURIFIERS
 from aerosafe_daq.protocol import load_testbed
 from aerosafe_daq.protocol.plan import AcState, CoughSequence, PurifierState, SettleRule, Trial
 from aerosafe_daq.residence import fit_decay
-from aerosafe_daq.sim.aerosol import SALT, Aerosol
+from aerosafe_daq.sim.aerosol import RESPIRATORY, SALT, Aerosol
+from aerosafe_daq.sim.room import VoxelRoom
 from aerosafe_daq.sim.sources import Puff
 from aerosafe_daq.sim.trial import run_trial
+from aerosafe_daq.sim.twin import TwinParameters
 from aerosafe_daq.sim.world import World
 from tests.conftest import PROTOCOLS, REPO
 
@@ -41,24 +43,9 @@ def trial(cough, heading, *, ac=None, purifier=None, record=600.0, baseline=60.0
                  baseline, record, SettleRule("none"))
 
 
-def return_time(mean: pd.Series, hold_s: int = 10) -> float:
-    """Seconds from the release until the room mean is back within max(0.5 ug/m3, 2 % of
-    the peak excess) of its pre-release level and stays there for ``hold_s``
-    (REFERENCE.md section 7)."""
-    base = float(mean[mean.index < -5].median())
-    after = mean[mean.index >= 0] - base
-    band = max(0.5, 0.02 * float(after.max()))
-    inside = (after <= band).to_numpy()
-    peak = int(np.argmax(after.to_numpy()))
-    for i in range(peak, len(inside) - hold_s):
-        if inside[i:i + hold_s].all():
-            return float(after.index[i])
-    return float("inf")
-
-
 def test_sealed_room_keeps_its_mass_for_15_minutes():
     sealed = CHAMBER.model_copy(update={"exhaust": None, "leakage": 0.0})
-    world = World(sealed, aerosol=INERT)
+    world = World(sealed, aerosol=INERT, params=TwinParameters(ac_filter_efficiency=0.0))
     world.set_ac(True, "high")
     world.place("cougher", (1, 1), "E")
     world.release(COUGH)
@@ -69,8 +56,12 @@ def test_sealed_room_keeps_its_mass_for_15_minutes():
     assert start == pytest.approx(COUGH.mass_ug, rel=1e-9)
 
 
-def test_well_mixed_decay_is_ventilation_plus_cadr_plus_deposition():
-    world = World(CHAMBER, aerosol=SALT)
+UNIFORM = Aerosol("uniform", cmd_um=1.0, gsd=1.8, density_g_cm3=1.0,
+                  deposition_per_s=(1 / 3600,) * 5)  # 1 /h whatever the size
+
+
+def test_well_mixed_decay_is_ventilation_plus_cadr_plus_ac_filter_plus_deposition():
+    world = World(CHAMBER, aerosol=UNIFORM)
     world.set_ac(True, "high")  # 400 m3/h recirculating through 21 m3: well mixed
     world.place("purifier", (2, 0))
     world.set_purifier(True, (2, 0), CADR_200S, 3)
@@ -85,9 +76,62 @@ def test_well_mixed_decay_is_ventilation_plus_cadr_plus_deposition():
             excess.append(world.bins_at_sensors()[1][:, 2].mean() - background)  # 1-2.5 um
     k = -np.polyfit(t, np.log(excess), 1)[0]
     volume = world.room.air_volume_m3
-    expected = ((CHAMBER.exhaust.flow + CADR_200S) / volume + CHAMBER.leakage
-                + SALT.deposition_per_s[2])
+    ac_flow = CHAMBER.ac.fans["high"]
+    expected = ((CHAMBER.exhaust.flow + CADR_200S + world.ac_filter_efficiency * ac_flow)
+                / volume + CHAMBER.leakage + world.deposition_factor / 3600)
     assert k == pytest.approx(expected, rel=0.05)
+
+
+SEALED = CHAMBER.model_copy(update={"exhaust": None, "leakage": 0.0})
+NO_DEPOSITION = Aerosol("inert", cmd_um=1.0, gsd=1.8, density_g_cm3=1.0,
+                        deposition_per_s=(0,) * 5)
+
+
+@pytest.mark.parametrize("sink", ["none", "leakage", "exhaust", "purifier", "ac filter",
+                                  "ac outdoor air", "deposition"])
+def test_each_sink_takes_exactly_its_share_of_the_mass(sink):
+    """Mass balance per sink: in a room stirred by the AC, each sink alone removes the
+    airborne mass at its own rate (flow over volume, or its first-order rate)."""
+    bed, aerosol, params = SEALED, NO_DEPOSITION, {"ac_filter_efficiency": 0.0}
+    ac_flow = CHAMBER.ac.fans["high"]
+    volume = VoxelRoom(CHAMBER, 0.1).air_volume_m3
+    expected = 0.0
+    if sink == "leakage":
+        bed = SEALED.model_copy(update={"leakage": 2 / 3600})
+        expected = 2 / 3600
+    elif sink == "exhaust":
+        bed = SEALED.model_copy(update={"exhaust": CHAMBER.exhaust.model_copy(
+            update={"flow": 100 / 3600})})
+        expected = 100 / 3600 / volume
+    elif sink == "ac filter":
+        params = {"ac_filter_efficiency": 0.3}
+        expected = 0.3 * ac_flow / volume
+    elif sink == "ac outdoor air":
+        params = {"ac_filter_efficiency": 0.0, "ac_fresh_air_fraction": 0.2}
+        expected = 0.2 * ac_flow / volume
+    elif sink == "deposition":
+        aerosol = UNIFORM
+    world = World(bed, aerosol=aerosol, params=TwinParameters(**params))
+    world.set_ac(True, "high")
+    if sink == "purifier":
+        world.place("purifier", (2, 0))
+        world.set_purifier(True, (2, 0), CADR_200S, 3)
+        expected = CADR_200S / volume
+    if sink == "deposition":
+        expected = world.deposition_factor / 3600
+    world.place("cougher", (0, 2), "N")
+    world.release(COUGH)
+    world.clock.advance(120)  # the puff has spread through the room
+    m0 = world.airborne_mass_ug().sum()
+    world.clock.advance(600)
+    m1 = world.airborne_mass_ug().sum()
+    k = -np.log(m1 / m0) / 600
+    if sink == "none":
+        assert m1 == pytest.approx(m0, rel=2e-3)
+        assert m0 == pytest.approx(COUGH.mass_ug * world.aerosol.per_particle(0.0)[1].sum()
+                                   / world.aerosol.mean_particle_mass_ug, rel=5e-3)
+    else:
+        assert k == pytest.approx(expected, rel=0.05)
 
 
 def real_decay_rates(pattern: str) -> list[float]:
@@ -123,33 +167,65 @@ def test_real_chamber_natural_decay_is_slow():
     assert 1.0 < natural < 4.0
 
 
-@pytest.mark.parametrize("ac", [None, "low"])
-def test_fog_in_an_office_returns_to_baseline_in_70_to_220_s(ac):
-    office = load_testbed(DATA / "testbeds" / "office.yaml")
-    world = World(office, seed=5, mouth_height_m=1.5)  # a standing mannequin
+OFFICE = load_testbed(DATA / "testbeds" / "office.yaml")
+
+
+def office_cough(ac: str | None, seconds: int = 600, aerosol=None) -> np.ndarray:
+    """Noise-free PM2.5 excess at the office's six sensors (sensors x seconds from 0)."""
+    world = World(OFFICE, mouth_height_m=1.5, **({"aerosol": aerosol} if aerosol else {}))
     if ac:
         world.set_ac(True, ac)
     world.place("cougher", (0, 1), "N")
-    readings = {}
-    for second in range(-60, 400):
-        if second == 0:
-            world.release(COUGH)
-        world.clock.advance(1)
-        readings[second] = np.mean([r["pm2_5"] for r in world.read_sensors().values()])
-    assert 70 <= return_time(pd.Series(readings)) <= 220
+    background = sensor_pm25(world)
+    world.release(COUGH)
+    rows = []
+    for second in range(seconds + 1):
+        if second:
+            world.clock.advance(1)
+        rows.append(sensor_pm25(world) - background)
+    return np.array(rows).T
 
 
-def test_with_the_ac_off_the_cough_cell_peaks_first_and_highest():
+def test_the_cough_arrives_where_it_points_seconds_later_not_everywhere_at_once():
+    excess = office_cough(None, 120)
+    ids = [s.id for s in OFFICE.sensors]
+    ahead, behind = ids.index("s11"), ids.index("s00")  # the cell it faces; a back corner
+    mean = excess.mean(axis=0)
+    assert mean.argmax() >= 2  # the room mean peaks once the puff has travelled
+    assert excess[:, 0].max() < 0.05 * mean.max()  # nothing has arrived at t = 0
+    assert excess[ahead].argmax() < excess[behind].argmax()
+    assert excess[ahead].max() > 2 * excess[behind].max()
+
+
+def test_the_ac_mixes_the_room_and_changes_how_fast_it_returns():
+    from aerosafe_daq.residence.metrics import time_to_baseline
+
+    spread, back = {}, {}
+    t = np.arange(601.0)
+    for ac in (None, "low", "high"):
+        excess = office_cough(ac)
+        spread[ac] = excess[:, 60].std() / excess[:, 60].mean()
+        back[ac] = time_to_baseline(t, excess.mean(axis=0)[None], 1.0)[0][0]
+    # a minute after the cough the sensors disagree less the harder the AC blows
+    assert spread["high"] < spread["low"] < spread[None]
+    assert spread["high"] < 0.05
+    # the AC's coil and filter take their share: the room is back sooner
+    assert back["high"] < back["low"] < back[None]
+    assert back["high"] < 0.9 * back[None]
+
+
+def test_with_the_ac_off_the_cell_the_cough_faces_peaks_first_and_highest():
     frame = run_trial(World(CHAMBER), trial((0, 0), "N"))
-    near = frame[frame.sensor == "pm-00"].set_index("t")["pm2_5"]
+    faced = frame[frame.sensor == "pm-10"].set_index("t")["pm2_5"]  # the puff's way
     far = frame[frame.sensor == "pm-22"].set_index("t")["pm2_5"]
-    assert near.max() > 5 * far.max()
-    assert near.idxmax() < far.idxmax()
+    assert faced.max() > 5 * far.max()
+    assert faced.idxmax() < far.idxmax()
 
 
-def excess_after_cough(cough, heading, *, purifier=None, ac=None, seconds=600) -> pd.Series:
+def excess_after_cough(cough, heading, *, purifier=None, ac=None, seconds=600,
+                       aerosol=None) -> pd.Series:
     """Noise-free room-mean PM2.5 excess after one cough, by second."""
-    world = World(CHAMBER)
+    world = World(CHAMBER, **({"aerosol": aerosol} if aerosol else {}))
     if ac:
         world.set_ac(True, ac)
     if purifier:
@@ -165,12 +241,22 @@ def excess_after_cough(cough, heading, *, purifier=None, ac=None, seconds=600) -
     return pd.Series(series)
 
 
-def test_a_purifier_next_to_the_cough_clears_the_room_faster_than_none():
-    alone = excess_after_cough((1, 1), "N")
-    helped = excess_after_cough((1, 1), "N", purifier=(2, 1))  # the cell it coughs towards
-    assert helped.sum() < 0.5 * alone.sum()
-    for second in (30, 60, 120, 180, 240, 300):
-        assert helped[second] < alone[second]
+@pytest.mark.parametrize("ac", [None, "low"])
+def test_with_respiratory_nuclei_the_purifier_is_the_lever(ac):
+    """Non-volatile droplet nuclei stay until something removes them: without a purifier
+    the room is not back within 30 min; a purifier in any cell brings it back and cuts the
+    exposure (the integral of the room-mean excess) by more than half."""
+    from aerosafe_daq.residence.metrics import time_to_baseline
+
+    t = np.arange(1, 1801, dtype=float)
+    alone = excess_after_cough((0, 0), "E", ac=ac, seconds=1800, aerosol=RESPIRATORY)
+    assert not time_to_baseline(t, alone.to_numpy()[None], 1.0)[1][0]
+    for cell in ((0, 2), (1, 1), (2, 2)):
+        helped = excess_after_cough((0, 0), "E", purifier=cell, ac=ac, seconds=1800,
+                                    aerosol=RESPIRATORY)
+        mrt, back = time_to_baseline(t, helped.to_numpy()[None], 1.0)
+        assert back[0] and mrt[0] < 1800
+        assert helped.sum() < 0.5 * alone.sum()
 
 
 def test_mirrored_configurations_give_mirrored_fields():

@@ -71,9 +71,11 @@ def test_load_trials_gives_nine_cells_on_the_time_base_from_the_cough(trials):
     assert len(trials) == 3 and tuple(trials.conditions.columns) == CONDITION_COLUMNS
     assert trials.grid.n_cells == 9 and trials.grid.testbed == "chamber-3x3"
     assert trials.grid.purifier_cadr_m3_h[3] == pytest.approx(167.0)
-    # the cough cell [1, 1] and the cell it faces ([2, 1], north) get the puff first
+    # the puff from cell [1, 1] travels north: the cell it faces ([2, 1]) peaks highest,
+    # and before the cells behind the cougher (row 0)
     first = trials.y[0]
-    assert set(np.argsort(first.max(axis=1))[-2:]) == {4, 7}
+    assert int(np.argmax(first.max(axis=1))) == 7
+    assert first[7].argmax() < min(first[c].argmax() for c in (0, 1, 2))
     assert first.max() > 0.1 and np.abs(first[:, -1]).max() < 0.05
 
 

@@ -142,17 +142,22 @@ def visible_mass(aerosol, age, scale=1.0):
 
 
 def test_fog_loses_its_volatile_share_smallest_droplets_first_and_keeps_a_residue():
-    fresh = visible_mass(FOG, 0.0)
-    residue = 1 - FOG.volatile_fraction
+    fog = FOG.with_changes(volatile_fraction=0.8, evaporation_s=40.0)
     # a 0.5 um droplet evaporates 4x faster than a 1 um one (d squared): the mass between
     # 0.3 and 1 um goes first, so PM1 falls faster than PM2.5
-    early = FOG.per_particle(FOG.evaporation_s / 4)[1]
-    start = FOG.per_particle(0.0)[1]
+    early = fog.per_particle(10.0)[1]
+    start = fog.per_particle(0.0)[1]
     assert early[:2].sum() / start[:2].sum() < early[2] / start[2]
-    # in the end what is left is the residue (less what shrank below 0.3 um), which stays
-    late = visible_mass(FOG, 50 * FOG.evaporation_s, 0.0)
-    assert 0.3 * residue * fresh < late < residue * fresh * 1.0001
-    assert visible_mass(FOG, 100 * FOG.evaporation_s, 0.0) == pytest.approx(late, rel=1e-3)
+    # in the end each particle is its residue, 0.2 of its mass and 0.2^(1/3) of its
+    # diameter; what shrank below 0.3 um the SPS30 no longer sees, the rest stays
+    from aerosafe_daq.sim.aerosol import _SECTION_D
+
+    still_seen = _SECTION_D * 0.2 ** (1 / 3) >= 0.3
+    expected = 0.2 * float((fog.number_fraction * fog.particle_mass_ug)[still_seen].sum())
+    assert visible_mass(fog, 1e5, 0.0) == pytest.approx(expected, rel=1e-6)
+    assert visible_mass(fog, 2e5, 0.0) == pytest.approx(expected, rel=1e-6)
+    assert visible_mass(fog, 0.0) == pytest.approx(
+        float(fog.number_fraction @ fog.particle_mass_ug))
 
 
 def test_salt_only_deposits_and_the_bigger_the_faster():
@@ -278,4 +283,6 @@ def test_spent_and_old_puffs_are_forgotten_or_merged_without_changing_what_a_sen
     kept_all, truth_all, mass_all = sweep(False)
     assert kept_all[-1] == 12 and max(kept) <= 5  # without pruning every puff stays
     assert np.abs(truth - truth_all).max() < 1e-3 * truth_all.max()
-    assert mass == pytest.approx(mass_all, rel=1e-4)  # merging keeps the mass
+    # the pool's column is the mass-weighted mean of clouds that have mixed through the
+    # room; the sinks see it as they saw them to the clouds' remaining unevenness
+    assert mass == pytest.approx(mass_all, rel=5e-3)

@@ -10,6 +10,7 @@ sensors:
 ac:
   name: mixing-fan
   fans: {on: 600 m3/h}
+  filter_efficiency: 0   # a plain fan
   outlet_m2: 0.07
   locations:
     floor: {position_m: [0.3, 0.75, 0.6], direction: E}
