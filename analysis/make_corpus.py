@@ -50,10 +50,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="write the sample from an existing corpus, run nothing")
     ap.add_argument("--per-purifier-cell", type=int, default=4,
                     help="grid-sweep purifier trials kept per purifier cell (default 4)")
+    ap.add_argument("--calibration", type=Path, default=None,
+                    help="a twin calibration (aerosafe sim calibrate) the sim runs with")
     args = ap.parse_args(argv)
     try:
         if not args.sample_only:
-            code = make_corpus(args.out)
+            code = make_corpus(args.out, args.calibration)
             if code:
                 return code
         if not args.no_sample:
@@ -83,11 +85,32 @@ def session_state(folder: Path, n_trials: int) -> str:
     return "partial" if todo or not (folder / "trials.parquet").is_file() else "complete"
 
 
-def make_corpus(out: Path) -> int:
+def calibrated_profile(out: Path, calibration: Path) -> Path:
+    """protocols/devices/sim.yaml with every sim entry taking ``calibration``, in ``out``."""
+    from ruamel.yaml import YAML
+
+    from aerosafe_daq.sim.twin import CalibrationError, load_calibration
+
+    try:
+        load_calibration(calibration)
+    except CalibrationError as exc:
+        raise CorpusError(str(exc)) from None
+    yaml = YAML()
+    profile = yaml.load((REPO / "protocols" / "devices" / "sim.yaml").read_text())
+    profile["sensors"]["*"]["calibration"] = str(calibration.resolve())
+    path = out / "devices-calibrated.yaml"
+    with path.open("w") as handle:
+        yaml.dump(profile, handle)
+    return path
+
+
+def make_corpus(out: Path, calibration: Path | None = None) -> int:
     from aerosafe_daq.protocol import load_protocol
 
     out.mkdir(parents=True, exist_ok=True)
     aerosafe = [sys.executable, "-m", "aerosafe_daq"]
+    devices = [] if calibration is None else ["--devices",
+                                              str(calibrated_profile(out, calibration))]
     for k, name in enumerate(PROTOCOLS, 1):
         protocol, folder = REPO / "protocols" / f"{name}.yaml", out / name
         n = len(load_protocol(protocol).trials)
@@ -102,7 +125,7 @@ def make_corpus(out: Path) -> int:
         else:
             print(f"{head}: running", flush=True)
             cmd = [*aerosafe, "run", str(protocol), "--out", str(folder),
-                   "--operator", OPERATOR]
+                   "--operator", OPERATOR, *devices]
         began = time.monotonic()
         code = subprocess.call(cmd, cwd=REPO)
         took = time.monotonic() - began

@@ -111,7 +111,8 @@ def _print(body: dict, defaults, parameters) -> None:
         print(f"sensor gains: {gains}")
     hold = body["holdout"]
     if hold["before"]:
-        print(f"held out ({hold['folds']} folds by run, {hold['after']['cases']} releases):")
+        print(f"held out ({hold['folds']} folds by {hold['by']}, {hold['after']['cases']} "
+              "releases):")
         print(f"{'':<8} {'curve error':>12} {'peak time (s)':>14} {'MRT error (s)':>14}")
         for label in ("before", "after"):
             s = hold[label]

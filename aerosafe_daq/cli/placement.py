@@ -82,6 +82,12 @@ def evaluate_placement(
                                 "cell and drive it after the cough, instead of standing there."),
     jobs: int = typer.Option(1, help="Sim trials run in this many processes."),
     testbed: Path = typer.Option(DEFAULT_TESTBED, help=TESTBED_HELP),
+    calibration: Path | None = typer.Option(
+        None, help="Twin calibration the sim's truth runs with (aerosafe sim calibrate; "
+        "default: the testbed's)."),
+    aerosol: str | None = typer.Option(
+        None, help="What the simulated coughs release: fog, salt, respiratory (default: the "
+        "testbed's)."),
 ) -> None:
     """Closed loop on the sim: each strategy's cell run in the world and scored by the true
     room MRT (optimal = Algorithm 1, fixed corner, random neighbour, oracle)."""
@@ -95,6 +101,8 @@ def evaluate_placement(
         if scenarios < 1 or jobs < 1:
             raise ArgumentError("--scenarios and --jobs must be 1 or more")
         placer, bed = _placer(model, testbed, tolerance)
+        bed = _twin_of(bed, calibration, aerosol)
+        placer.testbed = bed
         settings = SimSettings(resolution_m=resolution, truth=truth, travel=travel)
         drawn = draw_scenarios(bed, scenarios, coughs=coughs, seed=seed)
         with progress_bar(f"placement ({scenarios} scenarios)") as tick:
@@ -118,6 +126,21 @@ def evaluate_placement(
 
 
 # ---- helpers ------------------------------------------------------------------------------
+def _twin_of(bed, calibration: Path | None, aerosol: str | None):
+    """The testbed with the twin's calibration and aerosol the options name, checked."""
+    from ..sim.aerosol import load_aerosol
+    from ..sim.twin import load_calibration
+
+    update = {}
+    if calibration is not None:
+        load_calibration(calibration)
+        update["calibration"] = str(calibration.resolve())
+    if aerosol is not None:
+        load_aerosol(aerosol)
+        update["aerosol"] = aerosol
+    return bed.model_copy(update=update) if update else bed
+
+
 def _placer(run_dir: Path, testbed_path: Path, tolerance: float):
     from ..models import load_model
     from ..placement import Placer

@@ -146,9 +146,14 @@ def _pm25(world) -> np.ndarray:
 
 
 # ---- scores ----------------------------------------------------------------------------------
-def gains_for(cases: Sequence[Case], predictions: Sequence[np.ndarray],
-              normalise: bool) -> dict[str, float]:
-    """Least-squares gain per sensor over all cases: ``sum(x y) / sum(x^2)``."""
+GAIN_LIMITS = (0.8, 1.25)
+"""A unit's gain relative to the others: the SPS30's +-10 % accuracy, with room to spare."""
+
+
+def gains_for(cases: Sequence[Case], predictions: Sequence[np.ndarray]) -> dict[str, float]:
+    """Least-squares gain per sensor over all cases, ``sum(x y) / sum(x^2)``, relative to
+    the others (geometric mean one: the overall scale is the source's, not the sensors')
+    and within :data:`GAIN_LIMITS`, so that gains cannot stand in for the twin's physics."""
     num: dict[str, float] = {}
     den: dict[str, float] = {}
     for case, pred in zip(cases, predictions, strict=True):
@@ -157,11 +162,11 @@ def gains_for(cases: Sequence[Case], predictions: Sequence[np.ndarray],
             ok = np.isfinite(y)
             num[sensor] = num.get(sensor, 0.0) + float((x[ok] * y[ok]).sum())
             den[sensor] = den.get(sensor, 0.0) + float((x[ok] ** 2).sum())
-    gains = {s: float(np.clip(num[s] / den[s], 0.3, 3.0)) if den[s] > 0 else 1.0 for s in num}
-    if normalise and gains:
-        mean = math.exp(np.mean([math.log(g) for g in gains.values()]))
-        gains = {s: g / mean for s, g in gains.items()}
-    return gains
+    raw = {s: num[s] / den[s] if den[s] > 0 and num[s] > 0 else 1.0 for s in num}
+    if not raw:
+        return {}
+    mean = math.exp(np.mean([math.log(g) for g in raw.values()]))
+    return {s: float(np.clip(g / mean, *GAIN_LIMITS)) for s, g in raw.items()}
 
 
 def case_scores(case: Case, pred: np.ndarray) -> dict[str, float]:
@@ -209,8 +214,7 @@ def predict(problem: Problem, params: TwinParameters, cases: Sequence[Case],
     """The twin's curves for ``cases``, times the sensor gains (solved for when None)."""
     preds = [simulate_case(problem.testbed, c, params, problem.resolution_m) for c in cases]
     if gains is None:
-        gains = gains_for(cases, preds, "source_scale" in problem.free) \
-            if problem.fit_gains else {}
+        gains = gains_for(cases, preds) if problem.fit_gains else {}
     scaled = [p * np.array([gains.get(s, 1.0) for s in c.sensors])[:, None]
               for c, p in zip(cases, preds, strict=True)]
     return scaled, gains
@@ -294,7 +298,7 @@ def folds_of(cases: Sequence[Case], k: int) -> list[tuple[list[int], list[int]]]
     """``k`` folds by run (every case of a run on one side); by case when there are fewer
     runs than folds."""
     runs = sorted({c.run for c in cases})
-    keys = runs if len(runs) >= k else [c.label for c in cases]
+    keys = runs if len(runs) >= k else [c.label for c in cases]  # see fold_unit
     by = (lambda c: c.run) if len(runs) >= k else (lambda c: c.label)
     groups = [keys[i::k] for i in range(k)]
     out = []
@@ -302,6 +306,11 @@ def folds_of(cases: Sequence[Case], k: int) -> list[tuple[list[int], list[int]]]
         held = [i for i, c in enumerate(cases) if by(c) in group]
         out.append(([i for i in range(len(cases)) if i not in held], held))
     return [f for f in out if f[0] and f[1]]
+
+
+def fold_unit(cases: Sequence[Case], k: int) -> str:
+    """What :func:`folds_of` splits by: ``run``, or ``release`` with fewer runs than folds."""
+    return "run" if len({c.run for c in cases}) >= k else "release"
 
 
 def calibrate(problem: Problem, mapper: Callable, *, folds: int = 2, budget: int = 240,
@@ -328,7 +337,7 @@ def calibrate(problem: Problem, mapper: Callable, *, folds: int = 2, budget: int
     out = {"parameters": {k: v for k, v in final.params.values().items()
                           if k in problem.free},
            "sensor_gains": final.params.sensor_gains,
-           "holdout": {"folds": len(plan),
+           "holdout": {"folds": len(plan), "by": fold_unit(problem.cases, folds),
                        "before": mean_scores(before) if before else None,
                        "after": mean_scores(after) if after else None},
            "fit": {"objective": final.loss, "evaluations": final.evaluations,

@@ -98,9 +98,9 @@ class TwinParameters:
                 raise CalibrationError(f"twin parameter {name} = {value:g} is outside "
                                        f"[{spec.low:g}, {spec.high:g}]")
         for sensor, gain in self.sensor_gains.items():
-            if not 0.2 <= gain <= 5:
+            if not 0.5 <= gain <= 2:
                 raise CalibrationError(f"sensor gain of {sensor} = {gain:g} is outside "
-                                       "[0.2, 5]")
+                                       "[0.5, 2]")
 
     def values(self) -> dict[str, float | None]:
         return {name: getattr(self, name) for name in PARAMETERS}

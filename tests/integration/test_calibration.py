@@ -222,7 +222,8 @@ def test_sim_calibrate_cli_on_a_recorded_session_writes_a_usable_file(tmp_path):
                                               "mrt_error_s"}
         assert all(math.isfinite(v) for v in body["holdout"][side].values())
     assert body["holdout"]["after"]["curve_error"] < body["holdout"]["before"]["curve_error"]
-    assert load_calibration(out).natural_mixing_m_s == body["parameters"]["natural_mixing_m_s"]
+    assert load_calibration(out).natural_mixing_m_s == pytest.approx(
+        body["parameters"]["natural_mixing_m_s"], rel=1e-5)  # the file keeps 6 digits
     assert out.with_suffix(".png").stat().st_size > 10_000
     trial_out = tmp_path / "trial.parquet"
     main(["sim", "trial", "--cough-cell", "1,1", "--orientation", "N", "--record", "60",

@@ -39,7 +39,7 @@ def test_analyze_a_sim_session_gives_mrts_per_sensor_and_room(session):
     assert room["returned"].all()  # every quickstart trial settles back to its baseline
     assert ((room["mrt_s"] > 30) & (room["mrt_s"] < 600)).all()
     assert (room["peak"] > room["baseline"] + 10).all()
-    near = table[(table.trial == 0) & (table.sensor == "pm-11")].iloc[0]  # under the cough
+    near = table[(table.trial == 0) & (table.sensor == "pm-21")].iloc[0]  # the cell it faces
     far = table[(table.trial == 0) & (table.sensor == "pm-00")].iloc[0]
     assert near["peak"] > far["peak"] and near["t_peak_s"] <= far["t_peak_s"]
     assert np.isfinite(table["decay_per_h"]).mean() > 0.5

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -290,3 +292,31 @@ def test_with_the_ac_on_the_best_purifier_cell_need_not_be_next_to_the_cough():
     assert best not in neighbours
     assert exposure[best] < 0.95 * min(exposure[c] for c in neighbours)
     assert exposure[best] < 0.95 * excess_after_cough(cough, "E", ac="low").sum()
+
+
+def test_the_robwiss_chamber_from_the_cli_with_salt_gives_the_core_400s_cadr(tmp_path):
+    """The chamber's CADR test reproduced from the command line: a nebulised salt fill with
+    the mixing fan on, once without the purifier (natural decay, an hour) and once with a
+    Core 400S at speed 4, then ``aerosafe cadr`` on the two simulated logs, as on the real
+    ones: within 10 % of the 442 m3/h rating."""
+    from typer.testing import CliRunner
+
+    from aerosafe_daq.cli import app
+
+    runner = CliRunner()
+    chamber = str(DATA / "testbeds" / "robwiss-chamber.yaml")
+    common = ["sim", "trial", "--testbed", chamber, "--cough-cell", "1,0", "--orientation",
+              "E", "--ac", "on:on", "--aerosol", "salt", "--fog", "25", "--baseline", "60"]
+    natural, cleaned = tmp_path / "natural.parquet", tmp_path / "with.parquet"
+    for args in ([*common, "--record", "4500", "--out", str(natural)],
+                 [*common, "--record", "600", "--purifier", "0,1:4", "--purifier-model",
+                  "core-400s", "--out", str(cleaned)]):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 0, result.output
+    result = runner.invoke(app, ["cadr", "--natural", str(natural), "--with", str(cleaned),
+                                 "--volume", "4.154", "--json"])
+    assert result.exit_code == 0, result.output
+    body = json.loads(result.output)
+    rated = PURIFIERS["core-400s"].cadr_m3_per_s[4] * 3600
+    assert body["cadr_m3_per_h"] == pytest.approx(rated, rel=0.10)
+    assert 1.0 < body["k_natural_per_h"] < 4.0  # the real chamber's 2.0 /h, leakage and deposition
