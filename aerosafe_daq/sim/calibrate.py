@@ -50,7 +50,7 @@ COUGH_FLOW_M3_PER_S = 2.6e-3
 FREE_DEFAULT = ("natural_mixing_m_s", "jet_mixing", "volatile_fraction", "evaporation_s",
                 "deposition_scale", "ac_filter_efficiency", "source_scale")
 MAX_RECORD_S = 1800.0
-RELEASE_STEP_S = 2.0
+RELEASE_STEP_S = 10.0
 LOG_FLOOR_UG_M3 = 1.0
 
 
@@ -74,6 +74,8 @@ class Case:
     """(sensors, len(t)): PM2.5 over each sensor's baseline, ug/m3 (NaN where missing)."""
     delta: np.ndarray
     """Each sensor's return threshold, ug/m3."""
+    purifier_on_s: float = 0.0
+    """When the purifier was switched on, from the release (a CADR test's cleaner)."""
 
 
 @dataclass
@@ -119,10 +121,9 @@ def simulate_case(testbed: Testbed, case: Case, params: TwinParameters,
         world.set_layout(trial.layout)
     world.place("cougher", trial.cough_cell, trial.orientation)
     world.set_ac(trial.ac.power, trial.ac.fan, trial.ac.location)
-    if trial.purifier.power:
-        world.place("purifier", trial.purifier.cell)
-        world.set_purifier(True, trial.purifier.cell, trial.purifier.cadr_m3_per_s,
-                           trial.purifier.fan)
+    purifier_at = case.purifier_on_s if trial.purifier.power else math.inf
+    if purifier_at <= 0:
+        _purifier_on(world, trial)
     index = [world.sensor_ids.index(s) for s in case.sensors]
     background = _pm25(world)[index]
     onsets = sorted(trial.cough.onsets_s())
@@ -135,9 +136,19 @@ def simulate_case(testbed: Testbed, case: Case, params: TwinParameters,
         while onsets and onsets[0] <= t + 1e-9:
             world.clock.advance(max(0.0, start + onsets.pop(0) - world.clock.now_s))
             world.release(puff)
+        if t >= purifier_at:
+            world.clock.advance(max(0.0, start + purifier_at - world.clock.now_s))
+            _purifier_on(world, trial)
+            purifier_at = math.inf
         world.clock.advance(max(0.0, start + float(t) - world.clock.now_s))
         out[:, j] = _pm25(world)[index] - background
     return out
+
+
+def _purifier_on(world, trial: Trial) -> None:
+    world.place("purifier", trial.purifier.cell)
+    world.set_purifier(True, trial.purifier.cell, trial.purifier.cadr_m3_per_s,
+                       trial.purifier.fan)
 
 
 def _pm25(world) -> np.ndarray:
@@ -450,7 +461,7 @@ def conditions_trial(testbed: Testbed, data: dict) -> Trial:
     from ..catalog import PURIFIERS
 
     known = {"cough_cell", "orientation", "ac", "purifier", "purifier_model", "fog_s",
-             "layout", "aerosol"}
+             "layout", "aerosol", "release_s", "purifier_on_s"}
     unknown = set(data) - known
     if unknown:
         raise CalibrationDataError(f"conditions.yaml: unknown key {sorted(unknown)[0]!r} "
@@ -473,8 +484,11 @@ def conditions_trial(testbed: Testbed, data: dict) -> Trial:
         model = PURIFIERS[data.get("purifier_model", "core-200s")]
         level = int(fan) if fan else max(model.levels)
         purifier = PurifierState(True, (row, col), False, level, model.cadr_m3_per_s[level])
+    fog_s = float(data.get("fog_s", 3.0))
+    release_s = float(data.get("release_s", 0.0))
+    count = max(1, int(round(release_s / RELEASE_STEP_S)))  # a fill: puffs through it
     return Trial(0, 0, 0, (int(cell[0]), int(cell[1])), heading, ac, purifier,
-                 CoughSequence(1, 60.0, 0.95, float(data.get("fog_s", 3.0))), 0.0,
+                 CoughSequence(count, RELEASE_STEP_S, 0.95, fog_s / count), 0.0,
                  MAX_RECORD_S, SettleRule("none"), data.get("layout", "base"))
 
 

@@ -32,6 +32,7 @@ REFERENCE_AMBIENT_M_PER_S = 0.03
 """Room turbulence of that reach: still indoor air (the twin's default natural mixing)."""
 PUFF_GROWTH = 0.25            # puff radius over distance travelled (entrainment)
 PUFF_MAX_S = 60.0
+PUFF_SAMPLES = 8              # points of a step's way a sensor's reading averages
 
 
 def _box(centre: np.ndarray, half: np.ndarray, testbed: Testbed) -> Box:
@@ -167,18 +168,27 @@ class PuffTrack:
         blocked = (np.any(ahead < 0) or np.any(ahead > size)
                    or room.solid[room.voxel_of(ahead)])
         self.age_s += dt
+        self._last = (self.centre_m.copy(), self.sigma_m)
         if not blocked:
             self.centre_m = np.clip(moved, 0, size)
             self.travelled_m += step
         return (not blocked) and self.speed() > stop_m_per_s and self.age_s < PUFF_MAX_S
 
     def density_at(self, points: np.ndarray) -> np.ndarray:
-        """The cloud's share per m3 at ``points`` (n, 3): the Gaussian itself, so a sensor
-        the puff passes sees it whatever the voxel size (walls are left out: while a puff
-        travels it is clear of them by its width)."""
-        sigma = max(self.sigma_m, 1e-3)
-        r2 = ((np.asarray(points) - self.centre_m) ** 2).sum(axis=1)
-        return np.exp(-0.5 * r2 / sigma**2) / ((2 * pi) ** 1.5 * sigma**3)
+        """The cloud's share per m3 at ``points`` (n, 3), averaged over the last step as an
+        SPS30 averages over its one-second reading (the cloud sampled at ``PUFF_SAMPLES``
+        points of its way): the Gaussian itself, so a sensor the puff passes sees it whatever
+        the voxel size (walls are left out: while a puff travels it is clear of them by its
+        width)."""
+        points = np.asarray(points, float)
+        start, sigma0 = getattr(self, "_last", (self.centre_m, self.sigma_m))
+        total = np.zeros(len(points))
+        for f in (np.arange(PUFF_SAMPLES) + 0.5) / PUFF_SAMPLES:
+            centre = start + f * (self.centre_m - start)
+            sigma = max(sigma0 + f * (self.sigma_m - sigma0), 1e-3)
+            r2 = ((points - centre) ** 2).sum(axis=1)
+            total += np.exp(-0.5 * r2 / sigma**2) / ((2 * pi) ** 1.5 * sigma**3)
+        return total / PUFF_SAMPLES
 
     def distribution(self, room: VoxelRoom, centres: np.ndarray) -> np.ndarray:
         """The cloud over the air voxels, summing to one."""
