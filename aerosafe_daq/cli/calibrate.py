@@ -113,11 +113,15 @@ def _print(body: dict, defaults, parameters) -> None:
     if hold["before"]:
         print(f"held out ({hold['folds']} folds by {hold['by']}, {hold['after']['cases']} "
               "releases):")
-        print(f"{'':<8} {'curve error':>12} {'peak time (s)':>14} {'MRT error (s)':>14}")
-        for label in ("before", "after"):
+        print(f"{'':<17} {'curve error':>12} {'peak time (s)':>14} {'MRT error (s)':>14}")
+        rows = (("before", "twin, defaults"), ("after", "twin, calibrated"),
+                ("mean_curve", "mean curve"), ("nothing", "no excess"))
+        for label, text in rows:
             s = hold[label]
-            print(f"{label:<8} {s['curve_error']:>12.3f} {s['peak_time_error_s']:>14.1f} "
+            print(f"{text:<17} {s['curve_error']:>12.3f} {s['peak_time_error_s']:>14.1f} "
                   f"{s['mrt_error_s']:>14.1f}")
+        print("(mean curve: each sensor's mean over the training runs; no excess: the room "
+              "at its baseline throughout; curve error 1 by definition)")
     fit = body["fit"]
     print(f"fit on all {fit['cases']} releases: objective {fit['objective']:.4f}, "
           f"{fit['evaluations']} twin evaluations in {fit['seconds']:.0f} s")

@@ -52,10 +52,14 @@ def _cdf(d_um: float, cmd_um: float, gsd: float) -> float:
     return 0.5 * (1 + erf(log(d_um / cmd_um) / (sqrt(2) * log(gsd))))
 
 
+_EDGES = np.array(EDGES_UM)
+_LOG_BIN_MID = np.log(_BIN_MID_UM)
+
+
 def _bin_of(d_um: np.ndarray) -> np.ndarray:
     """SPS30 bin index of each diameter; -1 below 0.3 um (unseen), N_BINS - 1 at the top."""
-    index = np.searchsorted(EDGES_UM, d_um, side="right") - 1
-    return np.where(d_um < EDGES_UM[0], -1, np.minimum(index, N_BINS - 1))
+    index = np.searchsorted(_EDGES, d_um, side="right") - 1
+    return np.where(d_um < _EDGES[0], -1, np.minimum(index, N_BINS - 1))
 
 
 @dataclass(frozen=True)
@@ -95,6 +99,12 @@ class Aerosol:
         object.__setattr__(self, "number_fraction", weight / weight.sum())
         volume_cm3 = pi / 6 * (_SECTION_D * 1e-4) ** 3
         object.__setattr__(self, "particle_mass_ug", volume_cm3 * self.density_g_cm3 * 1e6)
+        # what every call needs: the evaporation time per section, and for the residue
+        # (or a non-volatile aerosol) its diameters, deposition rates and bins
+        object.__setattr__(self, "_tau", self.evaporation_s * _SECTION_D**2)
+        object.__setattr__(self, "_deposition", np.asarray(self.deposition_per_s, float))
+        d_end = _SECTION_D * np.cbrt(1.0 - self.volatile_fraction)
+        object.__setattr__(self, "_end", (d_end, self._rate(d_end), _bin_of(d_end)))
 
     @property
     def mean_particle_mass_ug(self) -> float:
@@ -126,15 +136,24 @@ class Aerosol:
         default one particle spread as :attr:`number_fraction`) and their diameters, after
         ``age_s`` (``inf``: evaporated) with a deposition exposure of ``exposure_s``
         (seconds at the still-air rate; default ``deposition_scale * age_s``)."""
-        left = 1.0 - self.volatile_fraction
-        if self.volatile_fraction > 0 and np.isfinite(age_s):
-            left = left + self.volatile_fraction * np.exp(
-                -age_s / (self.evaporation_s * _SECTION_D**2))
-        d = _SECTION_D * np.cbrt(np.broadcast_to(left, (SECTIONS,)))
-        rate = np.interp(np.log(d), np.log(_BIN_MID_UM), np.asarray(self.deposition_per_s))
+        d, rate, _ = self._sizes(age_s)
         exposure = deposition_scale * age_s if exposure_s is None else exposure_s
         start = self.number_fraction if numbers is None else numbers
         return start * np.exp(-rate * exposure), d
+
+    def _rate(self, d: np.ndarray) -> np.ndarray:
+        return np.interp(np.log(d), _LOG_BIN_MID, self._deposition)
+
+    def _sizes(self, age_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Diameter, deposition rate and SPS30 bin of each section's particles at an age."""
+        if self.volatile_fraction == 0 or not np.isfinite(age_s):
+            return self._end
+        left = (1.0 - self.volatile_fraction) + self.volatile_fraction * np.exp(
+            -age_s / self._tau)
+        if left[-1] - (1.0 - self.volatile_fraction) < 1e-9:  # all evaporated
+            return self._end
+        d = _SECTION_D * np.cbrt(left)
+        return d, self._rate(d), _bin_of(d)
 
     def per_particle(self, age_s: float, deposition_scale: float = 1.0,
                      numbers: np.ndarray | None = None, exposure_s: float | None = None
@@ -147,9 +166,11 @@ class Aerosol:
         True values: the SPS30's response is applied by the sensor. ``numbers``,
         ``exposure_s`` and an infinite age: see :meth:`sections`.
         """
-        airborne, d = self.sections(age_s, deposition_scale, numbers, exposure_s)
+        d, rate, which = self._sizes(age_s)
+        exposure = deposition_scale * age_s if exposure_s is None else exposure_s
+        start = self.number_fraction if numbers is None else numbers
+        airborne = start * np.exp(-rate * exposure)
         mass_share = (d / _SECTION_D) ** 3
-        which = _bin_of(d)
         seen = which >= 0
         bins = which[seen]
         n = airborne[seen]

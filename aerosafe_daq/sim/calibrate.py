@@ -51,6 +51,7 @@ FREE_DEFAULT = ("natural_mixing_m_s", "jet_mixing", "volatile_fraction", "evapor
                 "deposition_scale", "ac_filter_efficiency", "source_scale")
 MAX_RECORD_S = 1800.0
 RELEASE_STEP_S = 10.0
+FILL_VALVE_S = 0.1
 LOG_FLOOR_UG_M3 = 1.0
 
 
@@ -319,6 +320,24 @@ def folds_of(cases: Sequence[Case], k: int) -> list[tuple[list[int], list[int]]]
     return [f for f in out if f[0] and f[1]]
 
 
+def mean_curve_of(train: Sequence[Case], case: Case) -> np.ndarray:
+    """The trivial twin: each sensor's mean excess curve over the training cases (the room's
+    mean over its sensors where a training case lacks that sensor), on ``case``'s seconds."""
+    out = np.zeros_like(case.excess)
+    for i, sensor in enumerate(case.sensors):
+        rows = []
+        for other in train:
+            row = (other.excess[other.sensors.index(sensor)] if sensor in other.sensors
+                   else np.nanmean(other.excess, axis=0))
+            padded = np.full(len(case.t), np.nan)
+            n = min(len(row), len(case.t))
+            padded[:n] = row[:n]
+            rows.append(padded)
+        with np.errstate(all="ignore"):
+            out[i] = np.nan_to_num(np.nanmean(np.array(rows), axis=0))
+    return out
+
+
 def fold_unit(cases: Sequence[Case], k: int) -> str:
     """What :func:`folds_of` splits by: ``run``, or ``release`` with fewer runs than folds."""
     return "run" if len({c.run for c in cases}) >= k else "release"
@@ -330,7 +349,7 @@ def calibrate(problem: Problem, mapper: Callable, *, folds: int = 2, budget: int
     """Held-out scores before and after, then the fit on every case: the JSON of
     ``aerosafe sim calibrate --json`` plus the fitted parameters and curves to draw."""
     say = progress or (lambda _m: None)
-    before, after, curves = [], [], []
+    before, after, curves, mean_curve, nothing = [], [], [], [], []
     plan = folds_of(problem.cases, folds) if folds > 1 else []
     for n, (train, held) in enumerate(plan, 1):
         say(f"fold {n}/{len(plan)}: fitting on {len(train)} cases, holding out {len(held)}")
@@ -343,6 +362,9 @@ def calibrate(problem: Problem, mapper: Callable, *, folds: int = 2, budget: int
         before += [case_scores(c, p) for c, p in zip(held_cases, was, strict=True)]
         after += [case_scores(c, p) for c, p in zip(held_cases, now, strict=True)]
         curves += list(zip(held_cases, was, now, strict=True))
+        train_cases = [problem.cases[i] for i in train]
+        mean_curve += [case_scores(c, mean_curve_of(train_cases, c)) for c in held_cases]
+        nothing += [case_scores(c, np.zeros_like(c.excess)) for c in held_cases]
     say(f"fitting on all {len(problem.cases)} cases")
     final = fit(problem, mapper, budget=budget, seed=seed, progress=progress)
     out = {"parameters": {k: v for k, v in final.params.values().items()
@@ -350,7 +372,9 @@ def calibrate(problem: Problem, mapper: Callable, *, folds: int = 2, budget: int
            "sensor_gains": final.params.sensor_gains,
            "holdout": {"folds": len(plan), "by": fold_unit(problem.cases, folds),
                        "before": mean_scores(before) if before else None,
-                       "after": mean_scores(after) if after else None},
+                       "after": mean_scores(after) if after else None,
+                       "mean_curve": mean_scores(mean_curve) if mean_curve else None,
+                       "nothing": mean_scores(nothing) if nothing else None},
            "fit": {"objective": final.loss, "evaluations": final.evaluations,
                    "seconds": round(final.seconds, 1), "cases": len(problem.cases),
                    "free": list(problem.free), "resolution_m": problem.resolution_m}}
@@ -487,8 +511,9 @@ def conditions_trial(testbed: Testbed, data: dict) -> Trial:
     fog_s = float(data.get("fog_s", 3.0))
     release_s = float(data.get("release_s", 0.0))
     count = max(1, int(round(release_s / RELEASE_STEP_S)))  # a fill: puffs through it
+    valve_s = 0.95 if count == 1 else FILL_VALVE_S  # a fill's puffs carry little momentum
     return Trial(0, 0, 0, (int(cell[0]), int(cell[1])), heading, ac, purifier,
-                 CoughSequence(count, RELEASE_STEP_S, 0.95, fog_s / count), 0.0,
+                 CoughSequence(count, RELEASE_STEP_S, valve_s, fog_s / count), 0.0,
                  MAX_RECORD_S, SettleRule("none"), data.get("layout", "base"))
 
 

@@ -221,7 +221,11 @@ def test_sim_calibrate_cli_on_a_recorded_session_writes_a_usable_file(tmp_path):
         assert set(body["holdout"][side]) >= {"curve_error", "peak_time_error_s",
                                               "mrt_error_s"}
         assert all(math.isfinite(v) for v in body["holdout"][side].values())
-    assert body["holdout"]["after"]["curve_error"] < body["holdout"]["before"]["curve_error"]
+    hold = body["holdout"]
+    assert hold["after"]["curve_error"] < hold["before"]["curve_error"]
+    # beside the trivial twins that would embarrass it
+    assert hold["nothing"]["curve_error"] == pytest.approx(1.0)
+    assert hold["after"]["curve_error"] < min(hold["mean_curve"]["curve_error"], 1.0)
     assert load_calibration(out).natural_mixing_m_s == pytest.approx(
         body["parameters"]["natural_mixing_m_s"], rel=1e-5)  # the file keeps 6 digits
     assert out.with_suffix(".png").stat().st_size > 10_000
@@ -250,3 +254,24 @@ def test_cases_from_a_log_folder_take_their_conditions_file(tmp_path):
     k_real = -np.polyfit(case.t[late], np.log(case.excess[0, late]), 1)[0]
     k_twin = -np.polyfit(case.t[late], np.log(pred[0, late]), 1)[0]
     assert k_twin == pytest.approx(k_real, rel=0.35)
+
+
+def test_a_fill_is_spread_over_its_seconds_and_the_purifier_starts_when_told():
+    from aerosafe_daq.sim.calibrate import CalibrationDataError, conditions_trial
+
+    bed = load_testbed(REPO / "tests" / "data" / "testbeds" / "robwiss-chamber.yaml")
+    fill = conditions_trial(bed, {"fog_s": 25, "release_s": 100, "purifier": "0,1:4",
+                                  "purifier_model": "core-400s"})
+    assert fill.cough.count == 10 and fill.cough.interval_s == 10.0
+    assert fill.cough.fog_s * fill.cough.count == pytest.approx(25.0)  # the same mass
+    assert fill.purifier.cadr_m3_per_s == PURIFIERS["core-400s"].cadr_m3_per_s[4]
+    with pytest.raises(CalibrationDataError, match="unknown key 'fan'"):
+        conditions_trial(bed, {"fan": 3})
+    # the purifier switched on later leaves the first part of the curve as it was
+    t = np.arange(0.0, 301)
+    case = Case("r", "r#0", fill, "salt", ["sps30"], t, np.zeros((1, len(t))), np.ones(1))
+    early = simulate_case(bed, case, TwinParameters(), 0.25)  # on from the release
+    case.purifier_on_s = 200.0
+    switched = simulate_case(bed, case, TwinParameters(), 0.25)
+    assert early[0, 150] < 0.5 * switched[0, 150]
+    assert switched[0, 299] < 0.5 * switched[0, 199]  # falls fast once it runs
