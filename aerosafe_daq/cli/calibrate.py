@@ -113,15 +113,17 @@ def _print(body: dict, defaults, parameters) -> None:
     if hold["before"]:
         print(f"held out ({hold['folds']} folds by {hold['by']}, {hold['after']['cases']} "
               "releases):")
-        print(f"{'':<17} {'curve error':>12} {'peak time (s)':>14} {'MRT error (s)':>14}")
+        print(f"{'':<17} {'curve error':>14} {'peak time (s)':>16} {'MRT error (s)':>16}")
         rows = (("before", "twin, defaults"), ("after", "twin, calibrated"),
                 ("mean_curve", "mean curve"), ("nothing", "no excess"))
         for label, text in rows:
             s = hold[label]
-            print(f"{text:<17} {s['curve_error']:>12.3f} {s['peak_time_error_s']:>14.1f} "
-                  f"{s['mrt_error_s']:>14.1f}")
-        print("(mean curve: each sensor's mean over the training runs; no excess: the room "
-              "at its baseline throughout; curve error 1 by definition)")
+            print(f"{text:<17} {s['curve_error']:>6.3f} +- {s['curve_error_sd']:<5.3f}"
+                  f"{s['peak_time_error_s']:>8.1f} +- {s['peak_time_error_s_sd']:<5.1f}"
+                  f"{s['mrt_error_s']:>8.1f} +- {s['mrt_error_s_sd']:<5.1f}")
+        print("(+- the spread over held-out releases; mean curve: each sensor's mean over the "
+              "training runs; no excess: the room at its baseline throughout, curve error 1 "
+              "by definition)")
     fit = body["fit"]
     print(f"fit on all {fit['cases']} releases: objective {fit['objective']:.4f}, "
           f"{fit['evaluations']} twin evaluations in {fit['seconds']:.0f} s")

@@ -206,8 +206,11 @@ def case_scores(case: Case, pred: np.ndarray) -> dict[str, float]:
 
 
 def mean_scores(scores: Sequence[dict[str, float]]) -> dict[str, float]:
+    """The mean of each score over the cases, and its spread (``<score>_sd``, over cases)."""
     keys = ("curve_error", "peak_time_error_s", "mrt_error_s")
-    return {k: float(np.mean([s[k] for s in scores])) for k in keys} | {"cases": len(scores)}
+    out: dict[str, float] = {k: float(np.mean([s[k] for s in scores])) for k in keys}
+    out |= {f"{k}_sd": float(np.std([s[k] for s in scores])) for k in keys}
+    return out | {"cases": len(scores)}
 
 
 def score(problem: Problem, params: TwinParameters, cases: Sequence[Case] | None = None,
