@@ -134,9 +134,9 @@ def test_realtime_run_samples_at_1_hz_and_switches_relays_on_schedule(tmp_path, 
             assert first <= cough_s - 4.0 + 1.1 and last >= cough_s + 6.0 - 1.1, \
                 f"trial {trial.trial} {sensor}: samples from {first - cough_s:+.1f} s to " \
                 f"{last - cough_s:+.1f} s around the first cough"
-    # the cough reached the sensors: pm-11 sits over the cough cell
-    peak = pm[(pm.sensor == "pm-11") & (pm.t > 0)].pm2_5.max()
-    assert peak > 3 * pm[(pm.sensor == "pm-11") & (pm.t < -1)].pm2_5.median()
+    # the cough reached the sensors: trial 0 coughs north from [1, 1], towards pm-21
+    faced = pm[(pm.sensor == "pm-21") & (pm.trial == 0)]
+    assert faced[faced.t > 0].pm2_5.max() > 3 * faced[faced.t < -1].pm2_5.median()
 
     # the board received exactly the schedule's frames, each within 50 ms of its time
     edges, unclaimed = relay_edges(session, log)
