@@ -136,10 +136,15 @@ class Aerosol:
         default one particle spread as :attr:`number_fraction`) and their diameters, after
         ``age_s`` (``inf``: evaporated) with a deposition exposure of ``exposure_s``
         (seconds at the still-air rate; default ``deposition_scale * age_s``)."""
-        d, rate, _ = self._sizes(age_s)
+        airborne, d, _ = self._airborne(age_s, deposition_scale, numbers, exposure_s)
+        return airborne, d
+
+    def _airborne(self, age_s, deposition_scale, numbers, exposure_s):
+        """Airborne particles per section, their diameters and SPS30 bins."""
+        d, rate, which = self._sizes(age_s)
         exposure = deposition_scale * age_s if exposure_s is None else exposure_s
         start = self.number_fraction if numbers is None else numbers
-        return start * np.exp(-rate * exposure), d
+        return start * np.exp(-rate * exposure), d, which
 
     def _rate(self, d: np.ndarray) -> np.ndarray:
         return np.interp(np.log(d), _LOG_BIN_MID, self._deposition)
@@ -166,10 +171,7 @@ class Aerosol:
         True values: the SPS30's response is applied by the sensor. ``numbers``,
         ``exposure_s`` and an infinite age: see :meth:`sections`.
         """
-        d, rate, which = self._sizes(age_s)
-        exposure = deposition_scale * age_s if exposure_s is None else exposure_s
-        start = self.number_fraction if numbers is None else numbers
-        airborne = start * np.exp(-rate * exposure)
+        airborne, d, which = self._airborne(age_s, deposition_scale, numbers, exposure_s)
         mass_share = (d / _SECTION_D) ** 3
         seen = which >= 0
         bins = which[seen]

@@ -42,11 +42,10 @@ import pandas as pd
 from ..errors import AerosafeError
 from ..protocol.plan import AcState, CoughSequence, PurifierState, SettleRule, Trial
 from ..protocol.testbed import Testbed
-from .aerosol import Aerosol, load_aerosol
+from .aerosol import load_aerosol
 from .sources import Puff
-from .twin import DEFAULTS, PARAMETERS, TwinParameters
+from .twin import DEFAULTS, PARAMETERS, TwinParameters, ac_filter_efficiency
 
-COUGH_FLOW_M3_PER_S = 2.6e-3
 FREE_DEFAULT = ("natural_mixing_m_s", "jet_mixing", "volatile_fraction", "evaporation_s",
                 "deposition_scale", "ac_filter_efficiency", "source_scale")
 MAX_RECORD_S = 1800.0
@@ -89,17 +88,14 @@ class Problem:
     fit_gains: bool = True
 
     def bounds(self) -> list[tuple[float, float]]:
-        return [_to_unit(PARAMETERS[name], PARAMETERS[name].low, PARAMETERS[name].high)
-                for name in self.free]
+        specs = [PARAMETERS[name] for name in self.free]
+        return [(math.log(s.low), math.log(s.high)) if s.log else (s.low, s.high)
+                for s in specs]
 
     def params_at(self, x: Sequence[float]) -> TwinParameters:
         values = {name: _from_unit(PARAMETERS[name], v) for name, v in zip(self.free, x,
                                                                           strict=True)}
         return self.base.with_values(**values)
-
-
-def _to_unit(spec, low, high):
-    return (math.log(low), math.log(high)) if spec.log else (low, high)
 
 
 def _from_unit(spec, value: float) -> float:
@@ -112,7 +108,7 @@ def _from_unit(spec, value: float) -> float:
 def simulate_case(testbed: Testbed, case: Case, params: TwinParameters,
                   resolution_m: float = 0.2) -> np.ndarray:
     """The twin's noise-free PM2.5 excess at each sensor of ``case`` (sensors, len(t))."""
-    from .world import FOG_OUTPUT_UG_PER_S, World
+    from .world import COUGH_FLOW_M3_PER_S, FOG_OUTPUT_UG_PER_S, World
 
     trial = case.trial
     world = World.for_testbed(testbed, aerosol=case.aerosol,
@@ -298,10 +294,8 @@ def fit(problem: Problem, mapper: Callable, *, budget: int = 240, popsize: int |
 def _default_unit(problem: Problem, name: str) -> float:
     spec = PARAMETERS[name]
     value = getattr(problem.base, name)
-    if value is None and name == "ac_filter_efficiency":
-        from .world import World
-
-        value = World(problem.testbed, resolution_m=0.5).ac_filter_efficiency
+    if name == "ac_filter_efficiency":
+        value = ac_filter_efficiency(problem.base, problem.testbed)
     if value is None:
         aerosols = {c.aerosol for c in problem.cases}
         value = getattr(load_aerosol(sorted(aerosols)[0]), name)
@@ -312,13 +306,13 @@ def _default_unit(problem: Problem, name: str) -> float:
 def folds_of(cases: Sequence[Case], k: int) -> list[tuple[list[int], list[int]]]:
     """``k`` folds by run (every case of a run on one side); by case when there are fewer
     runs than folds."""
-    runs = sorted({c.run for c in cases})
-    keys = runs if len(runs) >= k else [c.label for c in cases]  # see fold_unit
-    by = (lambda c: c.run) if len(runs) >= k else (lambda c: c.label)
-    groups = [keys[i::k] for i in range(k)]
+    if fold_unit(cases, k) == "run":
+        key, keys = (lambda c: c.run), sorted({c.run for c in cases})
+    else:
+        key, keys = (lambda c: c.label), [c.label for c in cases]
     out = []
-    for group in groups:
-        held = [i for i, c in enumerate(cases) if by(c) in group]
+    for group in (set(keys[i::k]) for i in range(k)):
+        held = [i for i, c in enumerate(cases) if key(c) in group]
         out.append(([i for i in range(len(cases)) if i not in held], held))
     return [f for f in out if f[0] and f[1]]
 
@@ -572,10 +566,3 @@ def _case(run: str, label: str, trial: Trial, frame: pd.DataFrame, testbed: Test
         excess[i, inside.to_numpy()] = values.loc[inside].to_numpy() - base
     return Case(run, label, trial, aerosol, sensors, t, excess, delta)
 
-
-def aerosol_names(cases: Sequence[Case]) -> list[str]:
-    return sorted({c.aerosol for c in cases})
-
-
-def check_aerosols(cases: Sequence[Case]) -> list[Aerosol]:
-    return [load_aerosol(name) for name in aerosol_names(cases)]

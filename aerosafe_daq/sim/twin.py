@@ -117,6 +117,16 @@ DEFAULTS = TwinParameters()
 AC_FILTER_PRIOR = 0.1
 
 
+def ac_filter_efficiency(params: TwinParameters, testbed) -> float:
+    """The AC's coil and filter: the calibration's, else the testbed AC's, else the prior."""
+    if params.ac_filter_efficiency is not None:
+        return params.ac_filter_efficiency
+    unit = testbed.ac
+    if unit is not None and unit.filter_efficiency is not None:
+        return unit.filter_efficiency
+    return AC_FILTER_PRIOR
+
+
 def save_calibration(path: Path, params: TwinParameters, *, testbed: str,
                      extra: dict | None = None) -> None:
     from ruamel.yaml import YAML

@@ -47,7 +47,7 @@ from .sources import (
 )
 from .sps30 import Sps30Bank
 from .transport import DEFAULT_DIFFUSIVITY, Transport, build_transport, step_for
-from .twin import AC_FILTER_PRIOR, DEFAULTS, TwinParameters, load_calibration
+from .twin import DEFAULTS, TwinParameters, ac_filter_efficiency, load_calibration
 
 COUGH_FLOW_M3_PER_S = 2.6e-3   # the emulator's compressor valve: 2.6 L/s
 FOG_OUTPUT_UG_PER_S = 1000.0   # aerosol the fog machine loads into the tube per second
@@ -133,7 +133,7 @@ class World:
         changes = {k: v for k, v in (("volatile_fraction", self.params.volatile_fraction),
                                      ("evaporation_s", self.params.evaporation_s))
                    if v is not None}
-        if changes and self.aerosol.volatile_fraction > 0 or "volatile_fraction" in changes:
+        if changes:
             self.aerosol = self.aerosol.with_changes(**changes)
         self.layout = BASE_LAYOUT
         self.ac = AcState(power=False)
@@ -223,12 +223,7 @@ class World:
     @property
     def ac_filter_efficiency(self) -> float:
         """The calibration's, else the testbed AC's, else the prior."""
-        if self.params.ac_filter_efficiency is not None:
-            return self.params.ac_filter_efficiency
-        unit = self.testbed.ac
-        if unit is not None and unit.filter_efficiency is not None:
-            return unit.filter_efficiency
-        return AC_FILTER_PRIOR
+        return ac_filter_efficiency(self.params, self.testbed)
 
     def _local_sinks(self) -> None:
         """The AC's own sinks (coil and filter, outdoor air): each step they take the share
