@@ -3,11 +3,14 @@
     python analysis/make_corpus.py [--out corpus] [--sample datasets/sample] [--no-sample]
     make corpus
 
-Runs ``aerosafe run protocols/grid-sweep.yaml`` (396 trials, about 15 min on 2 cores) and
-``aerosafe run protocols/adaptation.yaml`` (16 trials under four setups) into
-``OUT/grid-sweep`` and ``OUT/adaptation``. The adaptation protocol's ``prompt:`` steps (furniture
-added, AC moved, fan changed) go on by themselves on the all-simulated testbed: ``aerosafe run``
-prints ``prompt (simulated testbed, going on): ...`` (docs/running.md, Prompts).
+Runs ``aerosafe run protocols/grid-sweep.yaml`` (372 trials, about 15 min on 2 cores),
+``aerosafe run protocols/adaptation.yaml`` (16 trials under four setups) and ``aerosafe run
+protocols/risk-sweep.yaml`` (72 trials of the respiratory aerosol) into ``OUT/grid-sweep``,
+``OUT/adaptation`` and ``OUT/risk-sweep``, on the sim profile with a real testbed's run-to-run
+spread (``variability: testbed``, written to ``OUT/devices-corpus.yaml``). The adaptation
+protocol's ``prompt:`` steps (furniture added, AC moved, fan changed) go on by themselves on the
+all-simulated testbed: ``aerosafe run`` prints ``prompt (simulated testbed, going on): ...``
+(docs/running.md, Prompts).
 
 Idempotent: a session whose ledger shows every trial done is skipped; one that was stopped or
 crashed is carried on with ``aerosafe run --resume`` (which also recovers a torn recording);
@@ -32,7 +35,9 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 REPO = Path(__file__).resolve().parents[1]
-PROTOCOLS = ("grid-sweep", "adaptation")
+PROTOCOLS = ("grid-sweep", "adaptation", "risk-sweep")
+SPREAD = "testbed"
+"""The run-to-run spread the corpus is made with (sim.twin.TESTBED_SPREAD)."""
 OPERATOR = "analysis/make_corpus.py"
 KEPT_PM = ("pm2_5",)
 """PM columns the sample keeps; the others are null (the models use PM2.5)."""
@@ -85,20 +90,23 @@ def session_state(folder: Path, n_trials: int) -> str:
     return "partial" if todo or not (folder / "trials.parquet").is_file() else "complete"
 
 
-def calibrated_profile(out: Path, calibration: Path) -> Path:
-    """protocols/devices/sim.yaml with every sim entry taking ``calibration``, in ``out``."""
+def corpus_profile(out: Path, calibration: Path | None) -> Path:
+    """protocols/devices/sim.yaml with the twin taking the corpus' run-to-run spread (and
+    ``calibration`` when given), in ``out``."""
     from ruamel.yaml import YAML
 
     from aerosafe_daq.sim.twin import CalibrationError, load_calibration
 
-    try:
-        load_calibration(calibration)
-    except CalibrationError as exc:
-        raise CorpusError(str(exc)) from None
     yaml = YAML()
     profile = yaml.load((REPO / "protocols" / "devices" / "sim.yaml").read_text())
-    profile["sensors"]["*"]["calibration"] = str(calibration.resolve())
-    path = out / "devices-calibrated.yaml"
+    profile["sensors"]["*"]["variability"] = SPREAD
+    if calibration is not None:
+        try:
+            load_calibration(calibration)
+        except CalibrationError as exc:
+            raise CorpusError(str(exc)) from None
+        profile["sensors"]["*"]["calibration"] = str(calibration.resolve())
+    path = out / "devices-corpus.yaml"
     with path.open("w") as handle:
         yaml.dump(profile, handle)
     return path
@@ -109,8 +117,7 @@ def make_corpus(out: Path, calibration: Path | None = None) -> int:
 
     out.mkdir(parents=True, exist_ok=True)
     aerosafe = [sys.executable, "-m", "aerosafe_daq"]
-    devices = [] if calibration is None else ["--devices",
-                                              str(calibrated_profile(out, calibration))]
+    devices = ["--devices", str(corpus_profile(out, calibration))]
     for k, name in enumerate(PROTOCOLS, 1):
         protocol, folder = REPO / "protocols" / f"{name}.yaml", out / name
         n = len(load_protocol(protocol).trials)

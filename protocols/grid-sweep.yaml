@@ -1,7 +1,11 @@
-# The paper's data collection: every cell and orientation with the AC off and at each fan
-# speed and the purifier off; then the purifier at each other cell with the AC on low.
+# The models' training corpus. First the paper's data collection with the purifier off: every
+# cell and orientation with the AC off and at each fan speed. Then the purifier, over every
+# condition a lab varies (purifier cell and fan, AC state and wall, furniture, cough cell and
+# heading): their full factorial is 8,000-odd trials, so a seeded draw of 240 of them. Last,
+# eight conditions run three times each, so the corpus shows how much a repeat differs.
+# Run it with run-to-run spread (make corpus does: variability 'testbed' on the sim profile).
 name: grid-sweep
-description: every cell x orientation x AC setting, then every purifier cell
+description: every cell x orientation x AC setting; then the purifier across every condition
 testbed: testbeds/chamber-3x3.yaml
 devices: devices/sim.yaml
 seed: 7
@@ -17,8 +21,19 @@ trials:
       orientation: all
     order: {blocked: ac}          # the AC changes least often; shuffled within each setting
   - sweep:
+      ac: [{power: off}, {power: on, fan: low, location: north},
+           {power: on, fan: high, location: north}, {power: on, fan: low, location: east},
+           {power: on, fan: high, location: east}]
+      layout: [base, furnished]
       cough_cell: all
       orientation: all
-      purifier: {cell: all, fan: 3}   # every accessible cell but the cougher's
-      ac: {power: on, fan: low}
+      purifier: [{cell: all, fan: 1}, {cell: all, fan: 2}, {cell: all, fan: 3}]
+    sample: 240                   # of the runnable combinations, drawn with the seed
+    order: {blocked: ac}
+  - sweep:
+      ac: [{power: off}, {power: on, fan: low}]
+      cough_cell: [[1, 1], [0, 2]]
+      orientation: [N, E]
+      purifier: {cell: [2, 0], fan: 3}
+    repeats: 3
     order: shuffled

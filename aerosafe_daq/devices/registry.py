@@ -160,8 +160,14 @@ def context_for(profile: Any, testbed: Any, seed: int = 0, *,
         if len(calibrations) > 1:
             raise DeviceError(f"the profile's sim entries name {len(calibrations)} "
                               f"calibrations ({', '.join(calibrations)}); one twin takes one")
+        spreads = {repr(e.variability): e.variability for e in entries
+                   if getattr(e, "variability", None) is not None}
+        if len(spreads) > 1:
+            raise DeviceError(f"the profile's sim entries name {len(spreads)} variabilities "
+                              f"({', '.join(sorted(spreads))}); one twin takes one")
         world = World.for_testbed(testbed, clock=clock, seed=seed,
-                                  calibration=calibrations[0] if calibrations else None)
+                                  calibration=calibrations[0] if calibrations else None,
+                                  variability=next(iter(spreads.values()), None))
     context = DeviceContext(clock=clock, world=world)
     context.broker = getattr(profile, "broker", None)
     return context

@@ -110,6 +110,15 @@ class Expander:
                 continue
             if fields is not None:
                 resolved.append((fields, levels))
+        if entry.sample is not None:
+            if entry.sample > len(resolved):
+                self.problems.append(self.source.problem(
+                    ("trials", i, "sample"), f"sample {entry.sample} is more than the sweep's "
+                    f"{len(resolved)} runnable combinations"))
+            else:
+                drawn = random.Random(f"aerosafe/{self.protocol.seed}/{i}/sample")
+                resolved = [resolved[k] for k in
+                            sorted(drawn.sample(range(len(resolved)), entry.sample))]
         runs = [(dict(fields, entry=i, repeat=r), levels)
                 for r in range(entry.repeats) for fields, levels in resolved]
         rng = random.Random(f"aerosafe/{self.protocol.seed}/{i}")

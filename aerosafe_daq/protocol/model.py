@@ -154,6 +154,9 @@ Order = Annotated[Literal["as-listed", "shuffled"] | Blocked, BeforeValidator(_r
 
 class SweepEntry(Model):
     sweep: SweepSpec
+    sample: PositiveInt | None = None
+    """Run only this many of the sweep's runnable combinations, drawn with the protocol seed
+    (a fractional design, for factorials too large to run whole); before ``repeats``."""
     repeats: PositiveInt = 1
     order: Order = "as-listed"
     """``as-listed``, ``shuffled`` (with the protocol seed) or ``{blocked: factor}``: grouped by

@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
-from pydantic import Field, PositiveInt, model_validator
+from pydantic import Field, PositiveInt, field_validator, model_validator
 
 from ..catalog import PURIFIERS, PurifierModel
 from ..errors import Problem
@@ -62,15 +62,33 @@ def split_broker_url(url: str, username_env: str = "AEROSAFE_MQTT_USERNAME",
     return parts.scheme, parts.hostname, port or BROKER_PORTS[parts.scheme]
 
 
+class TwinSettings(Model):
+    """What a sim entry may say about the simulated testbed; the twin takes one of each from
+    all the profile's sim entries."""
+
+    calibration: str | None = None
+    """A twin calibration file (``aerosafe sim calibrate``)."""
+    variability: str | dict[str, float] | None = None
+    """Run-to-run spread: ``testbed`` (a real testbed's), ``none``, or a mapping of
+    ``release_log_sd``, ``mixing_log_sd``, ``removal_log_sd``, ``heading_sd_deg``,
+    ``position_sd_m`` (docs/simulation.md, Run-to-run spread)."""
+
+    @field_validator("variability")
+    @classmethod
+    def _known_spread(cls, value: Any) -> Any:
+        from ..sim.twin import variability_from
+
+        variability_from(value)  # a CalibrationError is a ValueError: reported where written
+        return value
+
+
 class SensorSettings(Model):
     silent_limit: PositiveDuration = "10 s"
     """Longest gap between readings before the engine pauses the run."""
 
 
-class SimSensor(SensorSettings):
+class SimSensor(SensorSettings, TwinSettings):
     driver: Literal["sim"]
-    calibration: str | None = None
-    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
 
 
 class Sps30Uart(SensorSettings):
@@ -92,10 +110,8 @@ class RelaySettings(Model):
     """Watchdog: the relay is switched off after this long on, whatever the caller does."""
 
 
-class SimRelay(RelaySettings):
+class SimRelay(RelaySettings, TwinSettings):
     driver: Literal["sim"]
-    calibration: str | None = None
-    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
 
 
 class LcusRelay(RelaySettings):
@@ -113,10 +129,8 @@ class GpioRelay(RelaySettings):
     """Most relay modules switch on a low level."""
 
 
-class SimRover(Model):
+class SimRover(TwinSettings):
     driver: Literal["sim"]
-    calibration: str | None = None
-    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
     speed: Speed = DEFAULT_ROVER_SPEED
 
 
@@ -148,10 +162,8 @@ class PurifierSettings(Model):
         return self
 
 
-class SimPurifier(PurifierSettings):
+class SimPurifier(PurifierSettings, TwinSettings):
     driver: Literal["sim"]
-    calibration: str | None = None
-    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
 
 
 class VesyncPurifier(PurifierSettings):
@@ -181,16 +193,12 @@ class ManualAc(Model):
     """The operator is asked to set the AC and confirms."""
 
 
-class SimAc(Model):
+class SimAc(TwinSettings):
     driver: Literal["sim"]
-    calibration: str | None = None
-    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
 
 
-class SimMicrophone(Model):
+class SimMicrophone(TwinSettings):
     driver: Literal["sim"]
-    calibration: str | None = None
-    """A twin calibration file (``aerosafe sim calibrate``) for the simulated testbed."""
 
 
 class SoundDeviceMicrophone(Model):

@@ -201,15 +201,25 @@ class PuffTrack:
         return weight / weight.sum()
 
 
+def facing(heading: str, turn_deg: float = 0.0) -> np.ndarray:
+    """The unit vector of a heading (``N``, ``E``, ...), turned by ``turn_deg`` about the
+    vertical (counter-clockwise seen from above)."""
+    d = np.asarray(DIRECTIONS[heading], float)
+    if not turn_deg:
+        return d
+    c, s = np.cos(np.radians(turn_deg)), np.sin(np.radians(turn_deg))
+    return np.array([c * d[0] - s * d[1], s * d[0] + c * d[1], d[2]])
+
+
 def start_puff(mouth_m: np.ndarray, heading: str, puff: Puff,
-               reach_scale: float = 1.0) -> PuffTrack:
-    return PuffTrack(np.asarray(mouth_m, float), np.asarray(DIRECTIONS[heading], float),
+               reach_scale: float = 1.0, turn_deg: float = 0.0) -> PuffTrack:
+    return PuffTrack(np.asarray(mouth_m, float), facing(heading, turn_deg),
                      puff.impulse_m4_per_s, PUFF_COEFFICIENT * reach_scale,
                      puff.exit_speed_m_per_s, (3 * puff.volume_m3 / (4 * pi)) ** (1 / 3))
 
 
 def mouth_position(testbed: Testbed, cell: tuple[int, int], heading: str,
-                   height_m: float) -> np.ndarray:
+                   height_m: float, turn_deg: float = 0.0) -> np.ndarray:
     """The cougher's mouth: above its cell, ``MOUTH_AHEAD_M`` forward of the centre."""
     x, y = testbed.cell_center_m(cell)
-    return np.array([x, y, height_m]) + MOUTH_AHEAD_M * np.asarray(DIRECTIONS[heading])
+    return np.array([x, y, height_m]) + MOUTH_AHEAD_M * facing(heading, turn_deg)

@@ -114,6 +114,78 @@ class TwinParameters:
 
 
 DEFAULTS = TwinParameters()
+
+
+@dataclass(frozen=True)
+class Variability:
+    """Run-to-run spread of a real testbed: what differs between two runs of one condition.
+
+    Drawn afresh at every release (a seeded stream of the world's own, apart from the sensors'
+    noise), so repeats of a condition differ and a corpus has the spread a lab sees. Each draw
+    holds until the next release. Log-normal factors have median 1.
+
+    - ``release_log_sd``: the fog machine's output per shot (heater state, fluid level).
+    - ``mixing_log_sd``: the room's background turbulence (``natural_mixing_m_s``): thermal
+      plumes change with the room's and the walls' temperatures from run to run.
+    - ``removal_log_sd``: deposition and the AC filter's removal.
+    - ``heading_sd_deg``, ``position_sd_m``: the cougher rover's pose error (heading, and
+      position along each floor axis).
+    """
+
+    release_log_sd: float = 0.0
+    mixing_log_sd: float = 0.0
+    removal_log_sd: float = 0.0
+    heading_sd_deg: float = 0.0
+    position_sd_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if not 0 <= value <= SPREAD_LIMITS[name]:
+                raise CalibrationError(f"{name} = {value:g} is outside "
+                                       f"[0, {SPREAD_LIMITS[name]:g}]")
+
+    @property
+    def any(self) -> bool:
+        return any(asdict(self).values())
+
+
+SPREAD_LIMITS = {"release_log_sd": 1.5, "mixing_log_sd": 1.5, "removal_log_sd": 1.0,
+                 "heading_sd_deg": 45.0, "position_sd_m": 0.5}
+NO_SPREAD = Variability()
+TESTBED_SPREAD = Variability(release_log_sd=0.2, mixing_log_sd=0.3, removal_log_sd=0.03,
+                             heading_sd_deg=5.0, position_sd_m=0.05)
+"""A real testbed's spread (docs/simulation.md, Run-to-run spread). ``removal_log_sd`` is
+measured: the loss rate of 13 repeated fills of the robwiss chamber with one purifier varies by
+2.0 % (sd over mean) and of 5 with another by 4.6 %; the rest are priors, said as such:
+a fog machine's shot by 20 %, a still room's turbulence by 30 %, a rover's pose by 5 deg and
+5 cm."""
+VARIABILITY_PRESETS = {"none": NO_SPREAD, "testbed": TESTBED_SPREAD}
+
+
+def variability_from(value: str | dict | Variability | None) -> Variability:
+    """A preset's name (``none``, ``testbed``), a mapping of :class:`Variability` fields, or
+    one; None is no spread. CalibrationError says what is wrong (the caller says where)."""
+    if value is None:
+        return NO_SPREAD
+    if isinstance(value, Variability):
+        return value
+    if isinstance(value, str):
+        if value not in VARIABILITY_PRESETS:
+            raise CalibrationError(f"{value!r} is not a preset: write one of "
+                                   f"{', '.join(VARIABILITY_PRESETS)} or a mapping of "
+                                   f"{', '.join(SPREAD_LIMITS)}")
+        return VARIABILITY_PRESETS[value]
+    if isinstance(value, dict):
+        unknown = set(value) - set(SPREAD_LIMITS)
+        if unknown:
+            raise CalibrationError(f"unknown key {sorted(unknown)[0]!r} (known: "
+                                   f"{', '.join(SPREAD_LIMITS)})")
+        try:
+            return Variability(**{k: float(v) for k, v in value.items()})
+        except (TypeError, ValueError) as exc:
+            raise CalibrationError(str(exc)) from None
+    raise CalibrationError(f"expected a preset name or a mapping, not "
+                           f"{type(value).__name__}")
 AC_FILTER_PRIOR = 0.1
 
 

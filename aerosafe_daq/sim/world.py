@@ -47,7 +47,15 @@ from .sources import (
 )
 from .sps30 import Sps30Bank
 from .transport import DEFAULT_DIFFUSIVITY, Transport, build_transport, step_for
-from .twin import DEFAULTS, TwinParameters, ac_filter_efficiency, load_calibration
+from .twin import (
+    DEFAULTS,
+    NO_SPREAD,
+    TwinParameters,
+    Variability,
+    ac_filter_efficiency,
+    load_calibration,
+    variability_from,
+)
 
 COUGH_FLOW_M3_PER_S = 2.6e-3   # the emulator's compressor valve: 2.6 L/s
 FOG_OUTPUT_UG_PER_S = 1000.0   # aerosol the fog machine loads into the tube per second
@@ -109,10 +117,14 @@ class World:
     mouth_height_m: float = MOUTH_HEIGHT_M
     params: TwinParameters = DEFAULTS
     """The twin's free parameters (a calibration's; :mod:`.twin`)."""
+    variability: Variability = NO_SPREAD
+    """Run-to-run spread, drawn at each release (:class:`.twin.Variability`); none by
+    default, so a trial is a function of its conditions and seed."""
 
     @classmethod
     def for_testbed(cls, testbed: Testbed, *, aerosol: str | Aerosol | None = None,
                     calibration: str | Path | TwinParameters | None = None,
+                    variability: str | dict | Variability | None = None,
                     **options) -> World:
         """The twin of a testbed with its own aerosol and calibration (its ``aerosol:`` and
         ``calibration:`` keys) unless ``aerosol`` or ``calibration`` says otherwise."""
@@ -126,7 +138,8 @@ class World:
             params = calibration
         else:
             params = load_calibration(calibration)
-        return cls(testbed, aerosol=aerosol, params=params, **options)
+        return cls(testbed, aerosol=aerosol, params=params,
+                   variability=variability_from(variability), **options)
 
     def __post_init__(self) -> None:
         self.dt_s = step_for(self.resolution_m)
@@ -166,6 +179,9 @@ class World:
         self.sensor_ids = [s.id for s in self.testbed.sensors]
         serials = [f"SIM{self.seed:04d}{i:04d}" for i in range(len(self.sensor_ids))]
         self.sensors = Sps30Bank(serials, np.random.default_rng(self.seed))
+        self._spread_rng = np.random.default_rng([self.seed, 0x5EED])
+        self._spread = {"mixing": 1.0, "removal": 1.0}
+        """The factors of the latest draw of :attr:`variability` (1 without spread)."""
         unknown = set(self.params.sensor_gains) - set(self.sensor_ids)
         if unknown:
             raise SimError(f"calibration names sensor {sorted(unknown)[0]!r}, which testbed "
@@ -213,9 +229,10 @@ class World:
                       for v in self.air.vents) / volume
         scale = volume ** (1 / 3)
         jets = (self.params.jet_mixing * epsilon * scale) ** (1 / 3)
-        self.turbulence_m_per_s = float(np.hypot(self.params.natural_mixing_m_s, jets))
+        natural = self.params.natural_mixing_m_s * self._spread["mixing"]
+        self.turbulence_m_per_s = float(np.hypot(natural, jets))
         self.mixing_per_s = self.turbulence_m_per_s / scale
-        self.deposition_factor = self.params.deposition_scale * (
+        self.deposition_factor = self._spread["removal"] * self.params.deposition_scale * (
             1 + self.params.deposition_turbulence * self.turbulence_m_per_s / 0.1)
         fluid = self.room.fluid.ravel()
         self._fluid_share = fluid / fluid.sum()
@@ -234,8 +251,9 @@ class World:
         the transport matrix, so a calibration that tries another efficiency does not
         rebuild it."""
         self._ac_take = None
-        removal = self.params.ac_fresh_air_fraction + (
-            1 - self.params.ac_fresh_air_fraction) * self.ac_filter_efficiency
+        removal = self.params.ac_fresh_air_fraction + (1 - self.params.ac_fresh_air_fraction
+                                                       ) * min(1.0, self.ac_filter_efficiency
+                                                               * self._spread["removal"])
         if not (self.ac.power and removal > 0):
             return
         vent = ac_vent(self.testbed, self.ac.fan, self.ac.location)
@@ -345,16 +363,36 @@ class World:
         if "cougher" not in self.agents:
             raise SimError("no cougher on the testbed (testbed agents.cougher)")
         cell, heading = self.agents["cougher"]
-        mouth = mouth_position(self.testbed, cell, heading, self.mouth_height_m)
-        track = start_puff(mouth, heading, puff, self.params.cough_reach_scale)
+        turn_deg, shift_m, spread_mass = self._draw_spread()
+        mouth = mouth_position(self.testbed, cell, heading, self.mouth_height_m, turn_deg)
+        mouth[:2] += shift_m
+        track = start_puff(mouth, heading, puff, self.params.cough_reach_scale, turn_deg)
         column = track.distribution(self.room, self.centres)
         self._changes += 1
         self.tracers = (column[:, None] if self.tracers.size == 0
                         else np.column_stack([self.tracers, column]))
-        mass = puff.mass_ug * self.params.source_scale
+        mass = puff.mass_ug * self.params.source_scale * spread_mass
         self.releases.append(Release(self.clock.now_s, self.aerosol.count_for_mass(mass),
                                      self.aerosol, track))
         self._event("cough", f"{puff.volume_m3 * 1e3:.2f} L, {mass / 1e3:.1f} mg")
+
+    def _draw_spread(self) -> tuple[float, np.ndarray, float]:
+        """This release's draw of the run-to-run spread: the heading's turn (deg), the
+        mouth's shift on the floor (m) and the shot's mass factor; the room's turbulence and
+        removal factors hold from now to the next release."""
+        spread = self.variability
+        if not spread.any:
+            return 0.0, np.zeros(2), 1.0
+        rng = self._spread_rng
+        mass, mixing, removal = np.exp(rng.normal(0.0, [spread.release_log_sd,
+                                                        spread.mixing_log_sd,
+                                                        spread.removal_log_sd]))
+        turn = float(rng.normal(0.0, spread.heading_sd_deg))
+        shift = rng.normal(0.0, spread.position_sd_m, 2)
+        self._spread = {"mixing": float(mixing), "removal": float(removal)}
+        self._mixing()
+        self._local_sinks()
+        return turn, shift, float(mass)
 
     @property
     def centres(self) -> np.ndarray:

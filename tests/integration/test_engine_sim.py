@@ -126,7 +126,7 @@ def test_a_sensor_dying_mid_cough_pauses_and_an_unattended_run_stops_with_relays
 
 @pytest.mark.slow
 def test_the_grid_sweep_runs_every_planned_trial_with_its_conditions(tmp_path):
-    """All 396 trials of protocols/grid-sweep.yaml through the engine and the recorder, each
+    """All 372 trials of protocols/grid-sweep.yaml through the engine and the recorder, each
     trial's baseline and record shortened (the full sweep is days of simulated time) and the
     twin on a coarse grid; every other part of each trial as planned."""
     from dataclasses import replace
@@ -142,9 +142,9 @@ def test_the_grid_sweep_runs_every_planned_trial_with_its_conditions(tmp_path):
     world, devices = sim_devices(plan, resolution_m=0.3, seed=plan.seed)
     with Recorder(tmp_path / "s", clock=world.clock) as recorder:
         outcomes = Engine(plan, devices, world.clock, recorder, world=world).run()
-    assert [o.status for o in outcomes] == ["done"] * 396
+    assert [o.status for o in outcomes] == ["done"] * 372
     trials = Session(tmp_path / "s").trials.sort_values("trial")
-    assert len(trials) == len(plan.trials) == 396
+    assert len(trials) == len(plan.trials) == 372
     for row, trial in zip(trials.itertuples(), plan.trials, strict=True):
         assert (row.cough_row, row.cough_col, row.orientation) == (*trial.cough_cell,
                                                                     trial.orientation)

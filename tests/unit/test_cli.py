@@ -63,7 +63,7 @@ def test_missing_protocol_file_is_one_line(tmp_path):
 def test_plan_prints_the_sweep_and_its_estimate():
     result = runner.invoke(app, ["plan", str(PROTOCOLS / "grid-sweep.yaml")])
     assert result.exit_code == 0, result.output
-    assert "grid-sweep: 396 trials (seed 7)" in result.output
+    assert "grid-sweep: 372 trials (seed 7)" in result.output
     assert "Estimate: at most" in result.output
     assert "Device actions of trial 0" in result.output
 
