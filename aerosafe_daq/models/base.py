@@ -155,7 +155,7 @@ def _load_all() -> None:
     their extra is installed)."""
     from importlib import import_module
 
-    for module in ("compartment", "baselines", "neural", "maml"):
+    for module in ("trivial", "compartment", "baselines", "neural", "maml"):
         try:
             import_module(f"{__package__}.{module}")
         except ImportError:

@@ -33,13 +33,16 @@ from .base import REGISTRY, Estimator, ModelError, Progress, _load_all, make
 from .data import Trials
 from .metrics import scores
 
-MODEL_NAMES = ("compartment", "svr", "dtr", "gbr", "lstm", "comp-lstm", "comp-lstm-res",
-               "comp-gc-lstm", "comp-gc-lstm-res")
-"""The zoo in the order of the paper's Table II."""
+TRIVIAL = ("mean", "condition-mean")
+"""The trivial predictors (:mod:`.trivial`) every model is judged against."""
+NEURAL = ("lstm", "comp-lstm", "comp-lstm-res", "comp-gc-lstm", "comp-gc-lstm-res")
+MODEL_NAMES = (*TRIVIAL, "compartment", "svr", "dtr", "gbr", *NEURAL)
+"""The zoo: the trivial rows, then the paper's Table II in its order."""
 
 METRICS = ("mae", "mse", "rho", "mrte_s")
 
 LAYOUT = {  # (Base, ML module) as the paper's Table II names them
+    "mean": ("Trivial", "mean curve"), "condition-mean": ("Trivial", "condition mean"),
     "compartment": ("Multi-compartment", "-"),
     "svr": ("-", "SVR"), "dtr": ("-", "DTR"), "gbr": ("-", "GBR"), "lstm": ("-", "LSTM"),
     "comp-lstm": ("Multi-compartment", "LSTM"), "comp-lstm-res": ("Multi-compartment", "LSTM"),
@@ -55,7 +58,7 @@ CONFIGS: dict[str, dict[str, dict[str, Any]]] = {
         "svr": {"max_samples": 400},
         "dtr": {"max_depth": 6},
         "gbr": {"max_iter": 15},
-        **{name: dict(_TINY_NET) for name in MODEL_NAMES[4:]},
+        **{name: dict(_TINY_NET) for name in NEURAL},
     },
 }
 """Hyper-parameters by configuration and model name; a model not named takes its defaults."""
@@ -89,7 +92,7 @@ def check_extra(names: Iterable[str]) -> None:
 
     for name in names:
         module = "sklearn" if name in ("svr", "dtr", "gbr") else (
-            "torch" if name in MODEL_NAMES[4:] else None)
+            "torch" if name in NEURAL else None)
         if module is None:
             continue
         try:
@@ -347,7 +350,8 @@ def _adapted_scores(trials: Trials, index: np.ndarray, est: Estimator, k: int, r
 # ---- the tables as the paper lays them out --------------------------------------------------
 TABLE2_HEADER = ("Base", "ML module", "Residual", "MAE", "MSE", "rho", "MRTE s")
 TABLE3_HEADER = ("Model", "Change in setup", "k-shot", "MAE", "MSE", "rho", "MRTE s")
-DISPLAY = {"compartment": "Multi-compartment", "svr": "SVR", "dtr": "DTR", "gbr": "GBR",
+DISPLAY = {"mean": "Mean curve", "condition-mean": "Condition mean",
+           "compartment": "Multi-compartment", "svr": "SVR", "dtr": "DTR", "gbr": "GBR",
            "lstm": "LSTM", "comp-lstm": "Comp-LSTM", "comp-lstm-res": "Comp-LSTM-Res",
            "comp-gc-lstm": "Comp-GC-LSTM", "comp-gc-lstm-res": "Comp-GC-LSTM-Res"}
 
