@@ -42,11 +42,17 @@ PAPER = {  # the paper's Table II: MAE, MSE, rho, MRTE s (hybrids trained with M
 PAPER_BEST_MRTE_S = 34.191
 HYBRIDS = ("comp-lstm", "comp-lstm-res", "comp-gc-lstm", "comp-gc-lstm-res")
 BASELINES = ("svr", "dtr", "gbr", "lstm")
+TRIVIAL = ev.TRIVIAL
+FOG_SESSIONS = ("grid-sweep", "adaptation")
+"""The corpus sessions of Table II: the fog ones (risk-sweep's respiratory aerosol is another
+physics that no condition column tells the models about)."""
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, nargs="+", default=[ROOT / "corpus"])
+    parser.add_argument("--data", type=Path, nargs="+",
+                        default=[ROOT / "corpus" / name for name in FOG_SESSIONS])
+    parser.add_argument("--models", default="all")
     parser.add_argument("--from", dest="saved", type=Path, default=None,
                         help="Draw the results in this JSON instead of cross-validating.")
     parser.add_argument("--folds", type=int, default=5)
@@ -61,7 +67,8 @@ def main() -> None:
 
         trials = load_trials(args.data)
         start = time.perf_counter()
-        results = ev.cross_validate(trials, "all", args.folds, args.seed, config=args.config,
+        results = ev.cross_validate(trials, args.models, args.folds, args.seed,
+                                    config=args.config,
                                     progress=lambda d, t, s: print(f"{d}/{t} {s}",
                                                                    file=sys.stderr))
         doc = {"n_trials": len(trials), "folds": args.folds, "config": args.config,
@@ -92,11 +99,22 @@ def markdown(doc: dict) -> str:
         f"{doc.get('folds', 5)}-fold cross-validation by trial on {doc.get('n_trials', '?')} "
         f"trials ({', '.join(doc.get('sessions', []))}), configuration "
         f"{doc.get('config', 'default')!r}, seed {doc.get('seed', 0)}; hybrids meta-trained "
-        "with first-order MAML. Ours first, the paper's beside it. MAE and MSE are on "
-        "normalized concentration, each on its own scale (ours: the 99th percentile of the "
-        "trials' peak excess), so compare their ordering; rho and MRTE (s) compare directly.",
+        "with first-order MAML. Ours first (mean ± sd over the folds), the paper's beside it. "
+        "MAE and MSE are on normalized concentration, each on its own scale (ours: the 99th "
+        "percentile of the trials' peak excess), so compare their ordering; rho and MRTE (s) "
+        "compare directly. The first two rows are the trivial predictors every model is "
+        "judged against: each sensor's mean curve over the training trials (`mean`) and the "
+        "mean curve of the training trials that share the held-out trial's conditions "
+        "(`condition-mean`, models/trivial.py); the paper has no such rows.",
         "",
         ev.markdown(head, rows),
+        "## Against the trivial rows",
+        "",
+        "Folds (of the same split) on which each model's MRTE and MSE are below both trivial "
+        "rows'.",
+        "",
+        *against_trivial(results),
+        "",
         "## Ordered by MRTE",
         "",
         " < ".join(f"{ev.DISPLAY.get(r['model'], r['model'])} ({ev.fmt(r['mrte_s'], 1)} s)"
@@ -117,6 +135,33 @@ def _mrte(r: dict) -> float:
     return float("inf") if value is None else float(value)
 
 
+def _fold_wins(model: dict, rivals: list[dict], metric: str) -> tuple[int, int]:
+    """Folds on which ``model``'s ``metric`` is below every rival's, and the folds compared."""
+    folds = model.get("folds") or []
+    wins = sum(all(f[metric] is not None and r["folds"][k][metric] is not None
+                   and f[metric] < r["folds"][k][metric] for r in rivals)
+               for k, f in enumerate(folds) if all(len(r.get("folds") or []) > k
+                                                   for r in rivals))
+    return wins, len(folds)
+
+
+def against_trivial(results: list[dict]) -> list[str]:
+    by = {r["model"]: r for r in results}
+    trivial = [by[n] for n in TRIVIAL if n in by]
+    if not trivial:
+        return ["- no trivial row in the results"]
+    lines = []
+    for r in results:
+        if r["model"] in TRIVIAL:
+            continue
+        mrte, n = _fold_wins(r, trivial, "mrte_s")
+        mse, _ = _fold_wins(r, trivial, "mse")
+        beats = _mrte(r) < min(_mrte(t) for t in trivial)
+        lines.append(f"- {ev.DISPLAY.get(r['model'], r['model'])}: MRTE {mrte}/{n} folds, "
+                     f"MSE {mse}/{n}; mean MRTE below both: {_yes(beats)}.")
+    return lines
+
+
 def targets(results: list[dict]) -> list[str]:
     """The issue's targets, each met or not, from the results."""
     by = {r["model"]: r for r in results}
@@ -125,17 +170,28 @@ def targets(results: list[dict]) -> list[str]:
         return ["- no hybrid in the results"]
     best = min(hybrids, key=_mrte)
     name, mrte = ev.DISPLAY[best["model"]], _mrte(best)
-    lines = [f"- Best hybrid MRTE at or below the paper's best ({PAPER_BEST_MRTE_S:.1f} s): "
-             f"{_yes(mrte <= PAPER_BEST_MRTE_S)} ({name}, {mrte:.1f} s)."]
+    lines = []
+    trivial = [by[n] for n in TRIVIAL if n in by]
+    if trivial:
+        floor = min(_mrte(t) for t in trivial)
+        losers = [ev.DISPLAY[h["model"]] for h in hybrids if not _mrte(h) < floor]
+        lines.append(f"- Every hybrid's MRTE below both trivial rows' (best trivial "
+                     f"{floor:.1f} s): {_yes(not losers)}"
+                     + (f" (not: {', '.join(losers)})." if losers else "."))
     if "compartment" in by:
         comp = _mrte(by["compartment"])
-        lines.append(f"- Better than the compartment model alone ({comp:.1f} s): "
-                     f"{_yes(mrte < comp)}.")
+        losers = [ev.DISPLAY[h["model"]] for h in hybrids if not _mrte(h) < comp]
+        lines.append(f"- Every hybrid's MRTE below the compartment model's ({comp:.1f} s): "
+                     f"{_yes(not losers)}" + (f" (not: {', '.join(losers)})." if losers
+                                              else "."))
+    lines.append(f"- Best hybrid MRTE at or below the paper's best ({PAPER_BEST_MRTE_S:.1f} "
+                 f"s): {_yes(mrte <= PAPER_BEST_MRTE_S)} ({name}, {mrte:.1f} s).")
     baselines = [by[n] for n in BASELINES if n in by]
     if baselines:
         rival = min(baselines, key=_mrte)
-        lines.append(f"- Better than every ML baseline (best: {ev.DISPLAY[rival['model']]}, "
-                     f"{_mrte(rival):.1f} s): {_yes(mrte < _mrte(rival))}.")
+        lines.append(f"- Best hybrid ({name}) better than every ML baseline on MRTE (best: "
+                     f"{ev.DISPLAY[rival['model']]}, {_mrte(rival):.1f} s): "
+                     f"{_yes(mrte < _mrte(rival))}.")
     return lines
 
 

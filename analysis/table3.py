@@ -39,14 +39,18 @@ PAPER = {  # the paper's Table III (Comp-GC-LSTM, MAML-trained): MAE, MSE, rho, 
     ("AC fan speed", 2): (0.092, 0.041, 0.822, 72.84),
 }
 PAPER_MODEL = "comp-gc-lstm-res"  # the paper's row 1 is Table II's Comp-GC-LSTM-Res (34.191 s)
+DEFAULT_MODELS = f"mean,condition-mean,compartment,{PAPER_MODEL}"
+"""The paper's model beside the trivial rows (k-shot: the mean of the shots, or the shots
+added to the condition lookup) and the compartment model it builds on."""
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, nargs="+", default=[ROOT / "corpus"])
+    parser.add_argument("--data", type=Path, nargs="+",
+                        default=[ROOT / "corpus" / name for name in ("grid-sweep", "adaptation")])
     parser.add_argument("--from", dest="saved", type=Path, default=None,
                         help="Draw the results in this JSON instead of running.")
-    parser.add_argument("--models", default=PAPER_MODEL)
+    parser.add_argument("--models", default=DEFAULT_MODELS)
     parser.add_argument("--shots", default="0,2")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--config", default="default")
@@ -95,9 +99,16 @@ def markdown(doc: dict) -> str:
         f"{doc.get('config', 'default')!r}, seed {doc.get('seed', 0)}, k-shot rows the mean of "
         f"{doc.get('repeats', '?')} draw(s) of the shots). The paper's numbers are its "
         "Comp-GC-LSTM's (its row '-' is Table II's Comp-GC-LSTM-Res). MAE and MSE are on "
-        "each one's own normalization; rho and MRTE (s) compare directly.",
+        "each one's own normalization; rho and MRTE (s) compare directly. `Mean curve` and "
+        "`Condition mean` are the trivial rows (models/trivial.py): zero-shot they are the "
+        "reference trials' mean curve and condition lookup, k-shot the mean of the k shots and "
+        "the lookup with the shots added.",
         "",
         ev.markdown(head, rows),
+        "## Against the trivial rows",
+        "",
+        *against_trivial(doc["results"]),
+        "",
         "Setups behind each change:",
         "",
         *(f"- {change}: {names}" for change, names in setups.items()),
@@ -106,6 +117,23 @@ def markdown(doc: dict) -> str:
     if "elapsed_s" in doc:
         lines += [f"Run time: {doc['elapsed_s']:.0f} s.", ""]
     return "\n".join(lines)
+
+
+def against_trivial(rows: list[dict]) -> list[str]:
+    """Per change and k, whether each model's MRTE is below both trivial rows'."""
+    trivial = {(r["change"], r["k_shot"]): r for r in rows if r["model"] == "mean"}
+    lookup = {(r["change"], r["k_shot"]): r for r in rows if r["model"] == "condition-mean"}
+    lines = []
+    for r in rows:
+        key = (r["change"], r["k_shot"])
+        if r["model"] in ev.TRIVIAL or key not in trivial or key not in lookup:
+            continue
+        floor = min(trivial[key]["mrte_s"], lookup[key]["mrte_s"])
+        k = "" if r["k_shot"] is None else f", k={r['k_shot']}"
+        verdict = "yes" if r["mrte_s"] is not None and r["mrte_s"] < floor else "**no**"
+        lines.append(f"- {ev.DISPLAY.get(r['model'], r['model'])}, {r['change']}{k}: "
+                     f"{ev.fmt(r['mrte_s'], 1)} s against {ev.fmt(floor, 1)} s: {verdict}.")
+    return lines or ["- no trivial rows in the results"]
 
 
 def draw(rows: list[dict], path: Path) -> None:

@@ -1,14 +1,18 @@
 """How long the five-fold evaluation of the whole model zoo takes on the bundled sim corpus.
 
-Loads every session under ``corpus/`` (the grid sweep and the adaptation study), then runs
-:func:`aerosafe_daq.models.evaluate.cross_validate` on all nine models with their default
+Loads the corpus' fog sessions (``corpus/grid-sweep`` and ``corpus/adaptation``), then runs
+:func:`aerosafe_daq.models.evaluate.cross_validate` on the zoo (the two trivial rows and the
+paper's nine models) with their default
 hyper-parameters (the hybrids meta-trained with FOMAML, as the paper's Table II), one
 compartment fit per fold shared by the hybrids, on ``--threads`` cores (torch's intra-op
 threads and the OpenMP/BLAS pools). Prints one JSON object: the load and evaluation times,
 each model's fitting time over the folds and its scores (the results are Table II's, so
 ``analysis/table2.py --from`` can draw them); ``--out`` also writes it to a file.
 
-Target (issue 7): the whole evaluation under 20 minutes on 2 cores.
+Target (issue 7): the whole evaluation under 20 minutes on 2 cores. Baseline: the same
+evaluation before the trivial rows and the regenerated corpus, 894 s for 412 trials (five
+folds, 2 cores); the JSON gives both totals and the time per trial beside them.
+``--config tiny`` shrinks every model for a quick look (about a minute).
 
     .venv/bin/python benchmarks/bench_models.py [--data corpus] [--threads 2] [--out FILE]
 """
@@ -27,6 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 TARGET_S = 20 * 60.0
+BASELINE = {"evaluate_s": 894.0, "n_trials": 412, "folds": 5, "config": "default"}
+"""The last measured Table II run before this corpus (2 cores)."""
 
 
 def _shown(path) -> str:
@@ -37,7 +43,8 @@ def _shown(path) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, nargs="+", default=[ROOT / "corpus"])
+    parser.add_argument("--data", type=Path, nargs="+",
+                        default=[ROOT / "corpus" / "grid-sweep", ROOT / "corpus" / "adaptation"])
     parser.add_argument("--folds", type=int, default=5)
     parser.add_argument("--models", default="all")
     parser.add_argument("--config", default="default")
@@ -77,6 +84,12 @@ def main() -> None:
         "config": args.config, "seed": args.seed,
         "load_s": round(load_s, 1), "evaluate_s": round(evaluate_s, 1),
         "target_s": TARGET_S, "meets_target": evaluate_s < TARGET_S,
+        "s_per_trial": round(evaluate_s / len(trials), 3),
+        "baseline": {**BASELINE, "s_per_trial": round(BASELINE["evaluate_s"]
+                                                      / BASELINE["n_trials"], 3)},
+        "vs_baseline": (round(evaluate_s / BASELINE["evaluate_s"], 2)
+                        if args.config == BASELINE["config"] and args.folds == BASELINE["folds"]
+                        else None),
         "fit_s": {r["model"]: r["fit_s"] for r in results},
         "results": results,
     }

@@ -367,9 +367,17 @@ def fmt(value: Any, digits: int, *, significant: bool = False) -> str:
 
 def _metric_cells(row: dict[str, Any]) -> list[str]:
     """MAE and MSE to 3 decimals as the paper prints them (3 significant digits when smaller),
-    rho to 3 decimals, MRTE to 0.1 s."""
-    return [fmt(row["mae"], 3, significant=True), fmt(row["mse"], 3, significant=True),
-            fmt(row["rho"], 3), fmt(row["mrte_s"], 1)]
+    rho to 3 decimals, MRTE to 0.1 s; each with ``± sd`` over the folds when the row has it
+    (``<metric>_std``)."""
+    cells = []
+    for metric, digits, significant in (("mae", 3, True), ("mse", 3, True), ("rho", 3, False),
+                                        ("mrte_s", 1, False)):
+        cell = fmt(row[metric], digits, significant=significant)
+        spread = row.get(f"{metric}_std")
+        if spread is not None and np.isfinite(spread) and spread > 0 and cell != "-":
+            cell += f" ± {fmt(spread, digits, significant=significant)}"
+        cells.append(cell)
+    return cells
 
 
 def table2_cells(result: dict[str, Any]) -> list[str]:

@@ -125,6 +125,9 @@ def test_tables_follow_the_papers_layout(tmp_path):
               "rho": 0.85, "mrte_s": 34.191, "folds": []}
     assert ev.table2_cells(result) == ["Multi-compartment", "GC-LSTM", "yes", "0.061",
                                        "0.016", "0.850", "34.2"]
+    spread = {**result, "mae_std": 0.004, "mse_std": 0.0, "rho_std": 0.021, "mrte_s_std": 5.04}
+    assert ev.table2_cells(spread)[3:] == ["0.061 ± 0.004", "0.016", "0.850 ± 0.021",
+                                           "34.2 ± 5.0"]
     text = ev.markdown(ev.TABLE2_HEADER, [ev.table2_cells(result)])
     assert text.splitlines()[0] == "| Base | ML module | Residual | MAE | MSE | rho | MRTE s |"
     paths = ev.write_results([result], tmp_path, "table2", text, {"folds": 5})
