@@ -36,6 +36,9 @@ import pyarrow.parquet as pq
 
 REPO = Path(__file__).resolve().parents[1]
 PROTOCOLS = ("grid-sweep", "adaptation", "risk-sweep")
+SAMPLED = ("grid-sweep", "adaptation")
+"""The sessions the shipped sample cuts: the fog ones (the models take no aerosol feature, so
+risk-sweep's respiratory trials stay in the full corpus)."""
 SPREAD = "testbed"
 """The run-to-run spread the corpus is made with (sim.twin.TESTBED_SPREAD)."""
 OPERATOR = "analysis/make_corpus.py"
@@ -196,7 +199,7 @@ def write_sample(corpus: Path, out: Path, *, per_purifier_cell: int = 4) -> None
     )
 
     print(f"sample from {corpus} -> {out}", flush=True)
-    for name in PROTOCOLS:
+    for name in SAMPLED:
         src, dst = corpus / name, out / name
         n = len(load_protocol(REPO / "protocols" / f"{name}.yaml").trials)
         if session_state(src, n) != "complete" or not (src / PM_NAME).is_file():
