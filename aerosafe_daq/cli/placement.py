@@ -14,7 +14,12 @@ from .common import ArgumentError, console, parse_cell, parse_cough, reporting
 
 DEFAULT_TESTBED = Path("protocols/testbeds/chamber-3x3.yaml")
 MODEL_HELP = "A run folder written by aerosafe train --out."
-TESTBED_HELP = "The testbed file (furniture, outlets, accessible cells) the model was trained on."
+TESTBED_HELP = ("The testbed file (furniture, outlets, accessible cells, occupied cells) the model "
+                "was trained on.")
+OBJECTIVE_HELP = ("What Algorithm 1 minimizes: mrt (the paper's room residence time) or exposure "
+                  "(the time-integrated excess over the room, or the testbed's occupied cells).")
+EXPOSURE_TOLERANCE_HELP = ("Tau of the exposure objective, a fraction of the lowest predicted "
+                           "exposure (0.05: cells within 5 % count as best).")
 
 
 def register(root: typer.Typer) -> None:
@@ -41,28 +46,33 @@ def place(
     ac_location: str | None = typer.Option(None, help="Where the AC stands (default: the "
                                            "testbed's)."),
     tolerance: float = typer.Option(5.0, help="Tau, s: cells this close to the best count as "
-                                    "best."),
+                                    "best (the mrt objective)."),
+    objective: str = typer.Option("mrt", help=OBJECTIVE_HELP),
+    exposure_tolerance: float = typer.Option(0.05, help=EXPOSURE_TOLERANCE_HELP),
     fan: int | None = typer.Option(None, help="Purifier fan level (default: the top one)."),
     layout: str = typer.Option("base", help="Furniture layout of the testbed."),
     testbed: Path = typer.Option(DEFAULT_TESTBED, help=TESTBED_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the decision as JSON."),
 ) -> None:
-    """Algorithm 1 for one cough: the predicted residence time with the purifier at each cell,
-    and the cell chosen."""
+    """Algorithm 1 for one cough: the predicted residence time (or exposure) with the purifier
+    at each cell, and the cell chosen."""
     with reporting():
-        placer, bed = _placer(model, testbed, tolerance)
+        placer, bed = _placer(model, testbed, tolerance, objective, exposure_tolerance)
         situation = _situation(bed, placer, cough_cell, orientation, purifier_at, ac,
                                ac_location, fan, layout)
         decision = placer.decide(situation)
     if as_json:
         print(json.dumps(decision.to_dict()))
         return
-    print(f"predicted room MRT (s) with the purifier at each cell, model {placer.model.name}; "
+    what = ("room MRT (s)" if objective == "mrt" else
+            f"exposure over {_where(placer)} (ug s/m3)")
+    print(f"predicted {what} with the purifier at each cell, model {placer.model.name}; "
           f"cough at {list(situation.cough_cell)} facing {situation.orientation}, AC {ac}")
     console.print(_grid_table(bed, situation, decision))
     print("* chosen, + within tolerance, (P) the purifier now, - no place for it")
-    print(f"chosen cell {list(decision.cell)} (predicted MRT {decision.mrt_s:.0f} s): "
-          f"{decision.reason}; decided in {decision.latency_s * 1000:.0f} ms")
+    print(f"chosen cell {list(decision.cell)} (predicted MRT {decision.mrt_s:.0f} s, exposure "
+          f"{decision.exposure:.0f} ug s/m3): {decision.reason}; decided in "
+          f"{decision.latency_s * 1000:.0f} ms")
 
 
 def evaluate_placement(
@@ -73,7 +83,9 @@ def evaluate_placement(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON only."),
     out: Path = typer.Option(Path("evaluation"), help="Folder for the box plot (PNG) and the "
                              "per-scenario results (JSON)."),
-    tolerance: float = typer.Option(5.0, help="Algorithm 1's tau, s."),
+    tolerance: float = typer.Option(5.0, help="Algorithm 1's tau, s (the mrt objective)."),
+    objective: str = typer.Option("mrt", help=OBJECTIVE_HELP),
+    exposure_tolerance: float = typer.Option(0.05, help=EXPOSURE_TOLERANCE_HELP),
     resolution: float = typer.Option(0.1, help="Sim voxel size, m (0.2: about 4x faster, a "
                                      "coarser flow than the models were trained on)."),
     truth: str = typer.Option("clean", help="clean: the true aerosol at the sensors; sensors: "
@@ -90,7 +102,8 @@ def evaluate_placement(
         "testbed's)."),
 ) -> None:
     """Closed loop on the sim: each strategy's cell run in the world and scored by the true
-    room MRT (optimal = Algorithm 1, fixed corner, random neighbour, oracle)."""
+    room MRT and exposure (optimal = Algorithm 1 by --objective, fixed corner, random
+    neighbour, oracle)."""
     with reporting():
         from ..placement.closedloop import SimSettings, draw_scenarios, evaluate
         from ..placement.report import plot_strategies, write_results
@@ -100,7 +113,7 @@ def evaluate_placement(
             raise ArgumentError(f"--coughs {coughs}: use 1 or 3")
         if scenarios < 1 or jobs < 1:
             raise ArgumentError("--scenarios and --jobs must be 1 or more")
-        placer, bed = _placer(model, testbed, tolerance)
+        placer, bed = _placer(model, testbed, tolerance, objective, exposure_tolerance)
         bed = _twin_of(bed, calibration, aerosol)
         placer.testbed = bed
         settings = SimSettings(resolution_m=resolution, truth=truth, travel=travel)
@@ -108,6 +121,7 @@ def evaluate_placement(
         with progress_bar(f"placement ({scenarios} scenarios)") as tick:
             result = evaluate(placer, drawn, settings, seed=seed, jobs=jobs, progress=tick)
         stem = "placement-single" if coughs == 1 else "placement-multi"
+        stem += "" if objective == "mrt" else f"-{objective}"
         written = write_results(result, out, stem)
         written.append(plot_strategies(result, out / f"{stem}.png"))
     summary = result.summary()
@@ -116,12 +130,14 @@ def evaluate_placement(
         print(f"wrote {', '.join(map(str, written))}", file=sys.stderr)
         return
     console.print(_summary_table(summary))
-    share = summary["optimal_at_or_below"]
-    oracle = summary["optimal_vs_oracle"]
-    print(f"optimal at or below fixed corner in {share['fixed-corner']:.0%} of scenarios, "
-          f"random neighbour in {share['random-neighbour']:.0%}, both in {share['both']:.0%}; "
-          f"{oracle['ratio_of_means']:.3f}x the oracle's mean MRT; decisions took "
-          f"{summary['latency_s']['mean'] * 1000:.0f} ms on average")
+    for metric in (objective, *(m for m in summary["metrics"] if m != objective)):
+        share = summary["metrics"][metric]["optimal_at_or_below"]
+        oracle = summary["metrics"][metric]["optimal_vs_oracle"]
+        print(f"by {metric}{' (the objective)' if metric == objective else ''}: optimal at or "
+              f"below fixed corner in {share['fixed-corner']:.0%} of scenarios, random "
+              f"neighbour in {share['random-neighbour']:.0%}, both in {share['both']:.0%}; "
+              f"{oracle['ratio_of_means']:.3f}x the oracle's mean")
+    print(f"decisions took {summary['latency_s']['mean'] * 1000:.0f} ms on average")
     print(f"wrote {', '.join(map(str, written))}")
 
 
@@ -141,16 +157,29 @@ def _twin_of(bed, calibration: Path | None, aerosol: str | None):
     return bed.model_copy(update=update) if update else bed
 
 
-def _placer(run_dir: Path, testbed_path: Path, tolerance: float):
+def _placer(run_dir: Path, testbed_path: Path, tolerance: float, objective: str,
+            exposure_tolerance: float):
     from ..models import load_model
-    from ..placement import Placer
+    from ..placement import OBJECTIVES, Placer
     from ..protocol import load_testbed
 
+    if objective not in OBJECTIVES:
+        raise ArgumentError(f"--objective {objective!r}: use one of {', '.join(OBJECTIVES)}")
+    if not exposure_tolerance >= 0:
+        raise ArgumentError(f"--exposure-tolerance {exposure_tolerance:g}: use 0 or more (a "
+                            "fraction of the lowest exposure)")
     if not run_dir.exists():
         raise ArgumentError(f"--model {run_dir}: no such run folder (aerosafe train --out "
                             "writes one)")
     bed = load_testbed(testbed_path)
-    return Placer(load_model(run_dir), bed, tolerance_s=tolerance), bed
+    return Placer(load_model(run_dir), bed, tolerance_s=tolerance, objective=objective,
+                  exposure_tolerance=exposure_tolerance), bed
+
+
+def _where(placer) -> str:
+    occupied = placer.occupied
+    return ("the occupied cells " + " ".join(f"{r},{c}" for r, c in occupied) if occupied
+            else "the room")
 
 
 def _situation(bed, placer, cough_cell: str, orientation: str, purifier_at: str | None,
@@ -192,7 +221,9 @@ def _grid_table(bed, situation, decision) -> Table:
             if cell == tuple(situation.cough_cell):
                 text = "cough"
             elif cell in decision.predicted_mrt_s:
-                text = f"{decision.predicted_mrt_s[cell]:.0f}"
+                values = (decision.predicted_mrt_s if decision.objective == "mrt"
+                          else decision.predicted_exposure)
+                text = f"{values[cell]:.0f}"
                 if cell == decision.cell:
                     text = f"[bold]{text} *[/bold]"
                 elif cell in decision.candidates:
@@ -207,11 +238,15 @@ def _grid_table(bed, situation, decision) -> Table:
 
 
 def _summary_table(summary: dict) -> Table:
-    table = Table(title=f"true room MRT (s) over {summary['scenarios']} scenario(s), "
-                        f"{summary['coughs']} cough(s) each", title_justify="left")
-    for name in ("strategy", "mean", "median", "std", "min", "max", "censored"):
+    table = Table(title=f"true room MRT (s) and exposure ({summary['exposure_unit']}) over "
+                        f"{summary['scenarios']} scenario(s), {summary['coughs']} cough(s) "
+                        f"each; Algorithm 1 by {summary['objective']}", title_justify="left")
+    for name in ("strategy", "MRT mean", "median", "std", "min", "max", "censored",
+                 "exposure mean", "median", "std"):
         table.add_column(name, justify="left" if name == "strategy" else "right")
     for name, s in summary["strategies"].items():
         table.add_row(name, f"{s['mrt_s']:.1f}", f"{s['median_s']:.1f}", f"{s['std_s']:.1f}",
-                      f"{s['min_s']:.0f}", f"{s['max_s']:.0f}", str(s["censored"]))
+                      f"{s['min_s']:.0f}", f"{s['max_s']:.0f}", str(s["censored"]),
+                      f"{s['exposure']:.0f}", f"{s['exposure_median']:.0f}",
+                      f"{s['exposure_std']:.0f}")
     return table

@@ -2,9 +2,20 @@
 
 When a cough is heard at a cell, :class:`Placer` predicts the concentration with the purifier at
 every accessible cell (one batched ``predict`` of the digital-twin model), turns each prediction
-into a residence time, keeps the cells within ``tolerance_s`` (the paper's tau) of the best, and
-chooses the one nearest the purifier's current cell by grid path length around furniture
-(:meth:`~aerosafe_daq.protocol.testbed.Testbed.path_length_m`).
+into its objective (:mod:`.objective`), keeps the cells within the tolerance (the paper's tau)
+of the best, and chooses the one nearest the purifier's current cell by grid path length
+around furniture (:meth:`~aerosafe_daq.protocol.testbed.Testbed.path_length_m`).
+
+The objective (``objective``):
+
+- ``"mrt"`` (the default, the paper's): the residence time of a prediction, by ``criterion``;
+  tau is ``tolerance_s``, seconds.
+- ``"exposure"``: the predicted excess averaged over the room's cells (or the testbed's
+  ``occupied`` ones) and integrated over the model's horizon, ug s/m3; tau is
+  ``exposure_tolerance``, a fraction of the lowest (0.05: cells within 5 % of it).
+
+Every decision predicts both, whichever it minimizes: the fan policy runs on the predicted
+residence times, and a recorded decision shows what the other objective would have said.
 
 Residence time of a prediction (``criterion``):
 
@@ -38,6 +49,14 @@ from ..errors import AerosafeError
 from ..models.data import CONDITION_COLUMNS, ORIENTATIONS, GridSpec
 from ..models.metrics import mrt
 from ..protocol.testbed import BASE_LAYOUT, Testbed
+from .objective import (
+    DEFAULT_EXPOSURE_TOLERANCE,
+    DEFAULT_OBJECTIVE,
+    EXPOSURE_UNIT,
+    OBJECTIVES,
+    cell_mask,
+    exposure,
+)
 
 if TYPE_CHECKING:
     from ..models.base import Estimator
@@ -83,53 +102,91 @@ class Decision:
     predicted_mrt_s: dict[Cell, float]
     """Predicted residence time (s, ``criterion``) with the purifier at each candidate cell."""
     candidates: tuple[Cell, ...]
-    """The cells within ``tolerance_s`` of the best, nearest first."""
+    """The cells within tolerance of the best by the objective, nearest first."""
     best_mrt_s: float
+    """The lowest predicted residence time."""
     path_m: float | None
     """Grid path length from the purifier's cell to :attr:`cell` (``None``: its cell unknown)."""
     tolerance_s: float
     criterion: str
     reason: str
     latency_s: float
-    """Wall time of the decision: the batched prediction, the MRTs and the choice."""
+    """Wall time of the decision: the batched prediction, both objectives and the choice."""
+    objective: str = DEFAULT_OBJECTIVE
+    """What the choice minimized: ``mrt`` or ``exposure`` (:mod:`.objective`)."""
+    predicted_exposure: dict[Cell, float] = field(default_factory=dict)
+    """Predicted exposure (ug s/m3, over :attr:`occupied` or the room) at each candidate."""
+    best_exposure: float = float("nan")
+    exposure_tolerance: float = DEFAULT_EXPOSURE_TOLERANCE
+    occupied: tuple[Cell, ...] | None = None
+    """The cells the exposure is taken over; ``None``: the whole room."""
 
     @property
     def mrt_s(self) -> float:
         """Predicted residence time at the chosen cell."""
         return self.predicted_mrt_s[self.cell]
 
+    @property
+    def exposure(self) -> float:
+        """Predicted exposure (ug s/m3) at the chosen cell."""
+        return self.predicted_exposure.get(self.cell, float("nan"))
+
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready: cells as ``[row, col]``, the per-cell MRTs as ``"row,col": s``."""
-        return {"cell": list(self.cell), "mrt_s": round(self.mrt_s, 1),
-                "best_mrt_s": round(self.best_mrt_s, 1),
+        """JSON-ready: cells as ``[row, col]``, the per-cell figures as ``"row,col": value``."""
+        return {"cell": list(self.cell), "objective": self.objective,
+                "mrt_s": round(self.mrt_s, 1), "best_mrt_s": round(self.best_mrt_s, 1),
+                "exposure": _round(self.exposure), "best_exposure": _round(self.best_exposure),
                 "predicted_mrt_s": {f"{r},{c}": round(v, 1)
                                     for (r, c), v in self.predicted_mrt_s.items()},
+                "predicted_exposure": {f"{r},{c}": _round(v)
+                                       for (r, c), v in self.predicted_exposure.items()},
+                "exposure_unit": EXPOSURE_UNIT,
+                "occupied": None if self.occupied is None else [list(c) for c in self.occupied],
                 "candidates": [list(c) for c in self.candidates],
                 "path_m": None if self.path_m is None else round(self.path_m, 3),
-                "tolerance_s": self.tolerance_s, "criterion": self.criterion,
-                "reason": self.reason, "latency_s": round(self.latency_s, 4)}
+                "tolerance_s": self.tolerance_s, "exposure_tolerance": self.exposure_tolerance,
+                "criterion": self.criterion, "reason": self.reason,
+                "latency_s": round(self.latency_s, 4)}
+
+
+def _round(value: float) -> float | None:
+    return None if not np.isfinite(value) else round(float(value), 1)
 
 
 class Placer:
     """Algorithm 1 bound to a trained model and the testbed it was trained for.
 
-    ``model`` is any fitted :class:`~aerosafe_daq.models.base.Estimator`; ``profile`` the device
-    profile (for the purifier's CADR in the compartment model's grid check; optional).
+    ``model`` is any fitted :class:`~aerosafe_daq.models.base.Estimator`; ``objective`` what
+    :meth:`decide` minimizes unless told otherwise (the module docstring). The exposure is
+    taken over the testbed's ``occupied`` cells when it lists some.
     Raises :class:`~aerosafe_daq.models.base.ModelError` when the model is of another testbed.
     """
 
     def __init__(self, model: Estimator, testbed: Testbed, *,
                  tolerance_s: float = DEFAULT_TOLERANCE_S, criterion: str = "room",
+                 objective: str = DEFAULT_OBJECTIVE,
+                 exposure_tolerance: float = DEFAULT_EXPOSURE_TOLERANCE,
                  delta_ug_m3: float = DELTA_UG_M3, hold_s: float = HOLD_S, step_s: float = 1.0):
         if criterion not in CRITERIA:
             raise PlacementError(f"criterion {criterion!r} is not one of {', '.join(CRITERIA)}")
+        _check_objective(objective)
         if not tolerance_s >= 0:
             raise PlacementError(f"tolerance {tolerance_s:g} s: it must be 0 or more")
+        if not exposure_tolerance >= 0:
+            raise PlacementError(f"exposure tolerance {exposure_tolerance:g}: it must be 0 or "
+                                 "more (a fraction of the lowest exposure)")
         model.grid_.check_matches(grid_of(testbed), what="testbed")
         self.model, self.testbed = model, testbed
         self.grid: GridSpec = model.grid_
         self.tolerance_s, self.criterion = float(tolerance_s), criterion
+        self.objective, self.exposure_tolerance = objective, float(exposure_tolerance)
         self.delta_ug_m3, self.hold_s, self.step_s = float(delta_ug_m3), float(hold_s), step_s
+
+    @property
+    def occupied(self) -> tuple[Cell, ...] | None:
+        """The testbed's occupied cells (the exposure's cells); ``None``: the whole room."""
+        cells = tuple(tuple(c) for c in self.testbed.occupied)
+        return cells or None
 
     # ---- the pieces ---------------------------------------------------------------------
     def check(self, situation: Situation) -> None:
@@ -153,6 +210,9 @@ class Placer:
         if not times or times[0] != 0.0 or any(np.diff(times) < 0):
             raise PlacementError(f"cough times {list(times)}: they start at 0.0 (the first "
                                  "cough) and rise")
+        for cell in self.occupied or ():
+            if not bed.in_grid(cell):
+                raise PlacementError(f"occupied {bed.why_inaccessible(cell)}")
 
     def cells(self, situation: Situation) -> list[Cell]:
         """Where the purifier may go: the accessible cells of the layout but the cougher's,
@@ -186,25 +246,42 @@ class Placer:
                 for k, (r, c) in enumerate(cells)]
         return pd.DataFrame(rows, columns=list(CONDITION_COLUMNS))
 
-    def predict_mrt(self, situation: Situation, cells: list[Cell]) -> np.ndarray:
-        """(len(cells),) predicted residence time, s, by :attr:`criterion` (module docstring)."""
+    def predict(self, situation: Situation, cells: list[Cell]) -> tuple[np.ndarray, np.ndarray]:
+        """(len(cells),) predicted residence time, s, by :attr:`criterion`, and (len(cells),)
+        predicted exposure, ug s/m3, over :attr:`occupied` (the module docstring); one
+        batched prediction."""
         pred = np.asarray(self.model.predict(self.conditions(situation, cells)), dtype=float)
         t_model = np.asarray(self.model.t_s_, dtype=float)
+        scale = self.model.norm_.scale_ug_m3
+        mask = cell_mask(self.occupied, self.grid.rows, self.grid.cols)
+        dose = exposure(t_model, pred, mask) * scale
         t_fine = np.arange(t_model[0], t_model[-1] + self.step_s / 2, self.step_s)
         curves = np.nanmean(pred, axis=1, keepdims=True) if self.criterion == "room" else pred
         fine = _resample(t_model, curves, t_fine)
-        delta = np.full(fine.shape[:2], self.delta_ug_m3 / self.model.norm_.scale_ug_m3)
-        return np.nanmean(mrt(t_fine, fine, delta, self.hold_s), axis=1)
+        delta = np.full(fine.shape[:2], self.delta_ug_m3 / scale)
+        return np.nanmean(mrt(t_fine, fine, delta, self.hold_s), axis=1), dose
+
+    def predict_mrt(self, situation: Situation, cells: list[Cell]) -> np.ndarray:
+        """(len(cells),) predicted residence time, s, by :attr:`criterion`."""
+        return self.predict(situation, cells)[0]
 
     # ---- the algorithm ------------------------------------------------------------------
-    def decide(self, situation: Situation) -> Decision:
-        """Algorithm 1 for one heard cough (the module docstring)."""
+    def decide(self, situation: Situation, *, objective: str | None = None) -> Decision:
+        """Algorithm 1 for one heard cough (the module docstring); ``objective`` overrides
+        :attr:`objective` for this decision."""
         began = time.perf_counter()
+        objective = objective or self.objective
+        _check_objective(objective)
         self.check(situation)
         cells = self.cells(situation)
-        mrts = self.predict_mrt(situation, cells)
-        best = float(np.min(mrts))
-        within = [c for c, m in zip(cells, mrts, strict=True) if m <= best + self.tolerance_s]
+        mrts, doses = self.predict(situation, cells)
+        if objective == "mrt":
+            score, best = mrts, float(np.min(mrts))
+            limit = best + self.tolerance_s
+        else:
+            score, best = doses, float(np.min(doses))
+            limit = best + self.exposure_tolerance * abs(best)
+        within = [c for c, m in zip(cells, score, strict=True) if m <= limit]
         here = situation.purifier_cell
         if here is None:
             ranked = [(None, c) for c in within]
@@ -214,17 +291,31 @@ class Placer:
                             key=lambda pc: pc[0])
         path, cell = ranked[0]
         predicted = {c: float(m) for c, m in zip(cells, mrts, strict=True)}
+        dosed = {c: float(d) for c, d in zip(cells, doses, strict=True)}
         latency = time.perf_counter() - began
-        label = "room-mean MRT" if self.criterion == "room" else "mean cell MRT"
-        lowest = min(predicted, key=predicted.get)
-        reason = (f"lowest predicted {label} {best:.0f} s at {list(lowest)}; "
-                  f"{len(within)} cell(s) within {self.tolerance_s:g} s")
+        lowest = cells[int(np.argmin(score))]
+        if objective == "mrt":
+            label = "room-mean MRT" if self.criterion == "room" else "mean cell MRT"
+            reason = (f"lowest predicted {label} {best:.0f} s at {list(lowest)}; "
+                      f"{len(within)} cell(s) within {self.tolerance_s:g} s")
+        else:
+            where = "occupied-cell" if self.occupied else "room"
+            reason = (f"lowest predicted {where} exposure {best:.0f} {EXPOSURE_UNIT} at "
+                      f"{list(lowest)}; {len(within)} cell(s) within "
+                      f"{100 * self.exposure_tolerance:g} %")
         if here is not None:
             reason += f"; nearest to the purifier at {list(here)}: {path:g} m"
         return Decision(cell=cell, predicted_mrt_s=predicted,
-                        candidates=tuple(c for _, c in ranked), best_mrt_s=best, path_m=path,
-                        tolerance_s=self.tolerance_s, criterion=self.criterion, reason=reason,
-                        latency_s=latency)
+                        candidates=tuple(c for _, c in ranked), best_mrt_s=float(np.min(mrts)),
+                        path_m=path, tolerance_s=self.tolerance_s, criterion=self.criterion,
+                        reason=reason, latency_s=latency, objective=objective,
+                        predicted_exposure=dosed, best_exposure=float(np.min(doses)),
+                        exposure_tolerance=self.exposure_tolerance, occupied=self.occupied)
+
+
+def _check_objective(objective: str) -> None:
+    if objective not in OBJECTIVES:
+        raise PlacementError(f"objective {objective!r} is not one of {', '.join(OBJECTIVES)}")
 
 
 def decide(model: Estimator, testbed: Testbed, situation: Situation, **settings: Any

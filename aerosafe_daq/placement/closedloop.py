@@ -3,10 +3,13 @@
 For each random scenario (cough cell, orientation, AC state, the purifier's starting cell and,
 with several coughs, their schedule) every strategy of :mod:`.strategies` chooses, its choice
 is run in the sim :class:`~aerosafe_daq.sim.world.World`, and it is scored by the true room
-MRT; the oracle is the best of every candidate cell run the same way. Runs are shared: a
-strategy that chooses a cell the oracle ran reuses that run, so a scenario costs one sim trial
-per candidate cell (8 on the 3 x 3 chamber) plus one per Algorithm 1 path that moves the
-purifier at a later cough.
+MRT and the true exposure (:mod:`.objective`); Algorithm 1 minimizes its placer's
+``objective``. The oracle is the brute force: every candidate cell run the same way, and for
+each score the lowest (the two may be different cells; its ``cells`` is the objective's).
+Runs are shared: a strategy that chooses a cell the oracle ran reuses that run, so a scenario
+costs one sim trial per candidate cell (8 on the 3 x 3 chamber) plus one per Algorithm 1 path
+that moves the purifier at a later cough; ``cache`` shares them between evaluations too (the
+same scenarios by another objective cost only the paths the other choices add).
 
 How a choice is run (:class:`SimSettings`):
 
@@ -22,6 +25,9 @@ How a choice is run (:class:`SimSettings`):
   Either way the MRT is the residence analysis' (:func:`aerosafe_daq.residence.analyze.
   analyze_pm`, ``sensor = "room"``: time to baseline, delta 1 ug/m3, hold 30 s). A room that
   does not return within the record counts as the record length (and is counted as censored).
+  The exposure is each sensor's excess over its pre-cough baseline (the same analysis'),
+  averaged over the sensors (those in the testbed's ``occupied`` cells when it lists some)
+  and integrated from the first cough to the end of the record, ug s/m3.
 - ``resolution_m``: the sim's voxel size, 0.1 m as the models' training corpus; 0.2 m runs
   about 4x faster but is a different (coarser) room flow.
 """
@@ -33,7 +39,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -42,6 +48,7 @@ from ..catalog import PURIFIERS
 from ..protocol.plan import AcState, CoughSequence, PurifierState, SettleRule, Trial, relay_switches
 from ..protocol.testbed import Testbed
 from .algorithm import Cell, PlacementError, Placer, Situation
+from .objective import EXPOSURE_UNIT, OBJECTIVES, exposure
 from .strategies import (
     FIXED,
     OPTIMAL,
@@ -55,6 +62,8 @@ from .strategies import (
 
 Progress = Callable[[int, int, str], None]
 TRUTHS = ("clean", "sensors")
+METRICS = {"mrt": "mrt_s", "exposure": "exposure"}
+"""Each objective's key in a strategy's scores."""
 COUGH_DURATION_S, FOG_S = 0.95, 3.0
 Path = tuple[tuple[float | None, Cell], ...]
 """Where the purifier is during a trial: ``(None, cell)`` from the setup, then ``(t_s, cell)``
@@ -194,24 +203,63 @@ def simulate(testbed: Testbed, situation: Situation, path: Path, settings: SimSe
                          "t": np.repeat(np.round(t_out, 6), n), "pm2_5": pm_out.reshape(-1)})
 
 
-def room_mrt(frame: pd.DataFrame, record_s: float) -> tuple[float, bool]:
-    """The room mean's MRT (s) of a run, and whether it was censored at ``record_s``."""
+class RunScore(NamedTuple):
+    """The true scores of one run: room MRT (s), whether it was censored, exposure
+    (ug s/m3, :mod:`.objective`)."""
+
+    mrt_s: float
+    censored: bool
+    exposure: float
+
+
+def score_run(frame: pd.DataFrame, record_s: float, sensors: Sequence[str] | None = None
+              ) -> RunScore:
+    """The room MRT and the exposure over ``sensors`` (all when ``None``) of one run."""
     from ..residence.analyze import ROOM, analyze_pm
 
     stats = analyze_pm(frame, size="pm2_5")
     room = stats[stats["sensor"] == ROOM].iloc[0]
     if bool(room["returned"]) and np.isfinite(room["mrt_s"]):
-        return float(room["mrt_s"]), False
-    return float(record_s), True
+        mrt_s, censored = float(room["mrt_s"]), False
+    else:
+        mrt_s, censored = float(record_s), True
+    base = stats[stats["sensor"] != ROOM].set_index("sensor")["baseline"]
+    ids = list(base.index) if sensors is None else list(sensors)
+    table = frame[frame["sensor"].isin(ids)].pivot(index="t", columns="sensor", values="pm2_5")
+    excess = table[ids].to_numpy(dtype=float) - base.reindex(ids).to_numpy(dtype=float)
+    dose = exposure(table.index.to_numpy(dtype=float), excess.T[None], start_s=0.0)[0]
+    return RunScore(mrt_s, censored, float(dose))
 
 
-def run_path(testbed: Testbed, settings: SimSettings, job: tuple[Situation, Path]
-             ) -> tuple[float, bool]:
-    """True room MRT of one run: ``job`` is (situation, path). Module level: a process pool
+def room_mrt(frame: pd.DataFrame, record_s: float) -> tuple[float, bool]:
+    """The room mean's MRT (s) of a run, and whether it was censored at ``record_s``."""
+    score = score_run(frame, record_s)
+    return score.mrt_s, score.censored
+
+
+def occupied_sensors(testbed: Testbed) -> list[str] | None:
+    """The ids of the sensors in the testbed's occupied cells (the truth's exposure is read
+    there); ``None`` when it lists none (every sensor). An occupied cell without a sensor is a
+    :class:`PlacementError`: the sim's truth is what the sensors' positions see."""
+    if not testbed.occupied:
+        return None
+    by_cell: dict[tuple[int, int], list[str]] = {}
+    for sensor in testbed.sensors:
+        by_cell.setdefault(tuple(sensor.cell), []).append(sensor.id)
+    bare = [list(c) for c in testbed.occupied if tuple(c) not in by_cell]
+    if bare:
+        raise PlacementError(f"occupied cell(s) {bare} of testbed {testbed.name!r} have no "
+                             "sensor: the closed loop reads the true exposure at the sensors")
+    return [i for c in testbed.occupied for i in by_cell[tuple(c)]]
+
+
+def run_path(testbed: Testbed, settings: SimSettings, job: tuple[Situation, Path]) -> RunScore:
+    """True scores of one run: ``job`` is (situation, path). Module level: a process pool
     calls it."""
     situation, path = job
     record_s = float(situation.cough_times_s[-1]) + settings.record_after_last_s
-    return room_mrt(simulate(testbed, situation, path, settings), record_s)
+    return score_run(simulate(testbed, situation, path, settings), record_s,
+                     occupied_sensors(testbed))
 
 
 def path_of(testbed: Testbed, situation: Situation, moves: Moves, settings: SimSettings
@@ -238,7 +286,7 @@ def path_of(testbed: Testbed, situation: Situation, moves: Moves, settings: SimS
 # ---- the evaluation -----------------------------------------------------------------------
 @dataclass
 class Evaluation:
-    """Every scenario's choices and true MRTs; :meth:`summary` is the ``--json`` output."""
+    """Every scenario's choices and true scores; :meth:`summary` is the ``--json`` output."""
 
     scenarios: list[Scenario]
     rows: list[dict[str, Any]]
@@ -249,6 +297,9 @@ class Evaluation:
     elapsed_s: float = 0.0
     runs: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
+    objective: str = "mrt"
+    exposure_tolerance: float = 0.0
+    occupied: list[list[int]] | None = None
 
     @classmethod
     def from_dict(cls, saved: dict[str, Any]) -> Evaluation:
@@ -258,66 +309,124 @@ class Evaluation:
         return cls([], saved["scenarios"], SimSettings(**summary["settings"]),
                    model=summary.get("model", ""), tolerance_s=summary.get("tolerance_s", 0.0),
                    criterion=summary.get("criterion", "room"),
-                   elapsed_s=summary.get("elapsed_s", 0.0), runs=summary.get("sim_runs", 0))
+                   elapsed_s=summary.get("elapsed_s", 0.0), runs=summary.get("sim_runs", 0),
+                   objective=summary.get("objective", "mrt"),
+                   exposure_tolerance=summary.get("exposure_tolerance", 0.0),
+                   occupied=summary.get("occupied"),
+                   extra={k: summary[k] for k in ("aerosol", "calibration") if k in summary})
 
     def mrts(self, strategy: str) -> np.ndarray:
-        return np.array([r["strategies"][strategy]["mrt_s"] for r in self.rows])
+        return self.scores(strategy, "mrt")
+
+    def scores(self, strategy: str, metric: str | None = None) -> np.ndarray:
+        """(scenarios,) the true ``metric`` (``mrt``, ``exposure``; default the objective) of
+        ``strategy``."""
+        key = METRICS[metric or self.objective]
+        return np.array([r["strategies"][strategy][key] for r in self.rows], dtype=float)
 
     def summary(self) -> dict[str, Any]:
         strategies = {}
         for name in (OPTIMAL, FIXED, RANDOM, ORACLE):
-            values = self.mrts(name)
+            mrts, doses = self.scores(name, "mrt"), self.scores(name, "exposure")
             strategies[name] = {
-                "mrt_s": float(values.mean()), "median_s": float(np.median(values)),
-                "std_s": float(values.std()), "min_s": float(values.min()),
-                "max_s": float(values.max()),
-                "censored": int(sum(r["strategies"][name]["censored"] for r in self.rows))}
-        opt, oracle = self.mrts(OPTIMAL), self.mrts(ORACLE)
-        at_or_below = {name: float(np.mean(opt <= self.mrts(name) + 1e-9))
-                       for name in (FIXED, RANDOM)}
-        at_or_below["both"] = float(np.mean((opt <= self.mrts(FIXED) + 1e-9)
-                                            & (opt <= self.mrts(RANDOM) + 1e-9)))
+                "mrt_s": float(mrts.mean()), "median_s": float(np.median(mrts)),
+                "std_s": float(mrts.std()), "min_s": float(mrts.min()),
+                "max_s": float(mrts.max()),
+                "censored": int(sum(r["strategies"][name]["censored"] for r in self.rows)),
+                "exposure": float(doses.mean()), "exposure_median": float(np.median(doses)),
+                "exposure_std": float(doses.std()), "exposure_min": float(doses.min()),
+                "exposure_max": float(doses.max())}
+        metrics = {m: self._metric(m) for m in OBJECTIVES}
         by_ac = {}
         for ac in sorted({r["ac"] for r in self.rows}):
             mine = np.array([r["ac"] == ac for r in self.rows])
-            by_ac[ac] = {"scenarios": int(mine.sum()),
-                         **{f"{name}_mrt_s": float(self.mrts(name)[mine].mean())
-                            for name in (OPTIMAL, FIXED, RANDOM, ORACLE)},
-                         "optimal_at_or_below_both": float(np.mean(
-                             (opt[mine] <= self.mrts(FIXED)[mine] + 1e-9)
-                             & (opt[mine] <= self.mrts(RANDOM)[mine] + 1e-9)))}
+            entry: dict[str, Any] = {"scenarios": int(mine.sum())}
+            for metric, key in METRICS.items():
+                for name in (OPTIMAL, FIXED, RANDOM, ORACLE):
+                    entry[f"{name}_{key}"] = float(self.scores(name, metric)[mine].mean())
+                entry[f"optimal_at_or_below_both_{metric}"] = float(np.mean(
+                    _at_or_below(self, metric, FIXED)[mine]
+                    & _at_or_below(self, metric, RANDOM)[mine]))
+            entry["optimal_at_or_below_both"] = entry[
+                f"optimal_at_or_below_both_{self.objective}"]
+            by_ac[ac] = entry
         latency = np.array([d for r in self.rows for d in r["latency_s"]])
-        return {"strategies": strategies, "scenarios": len(self.rows),
+        return {"objective": self.objective, "strategies": strategies,
+                "scenarios": len(self.rows),
                 "coughs": len(self.rows[0]["cough_times_s"]) if self.rows else 0,
-                "optimal_at_or_below": at_or_below,
-                "optimal_vs_oracle": {"ratio_of_means": float(opt.mean() / oracle.mean()),
-                                      "mean_ratio": float(np.mean(opt / oracle)),
-                                      "mean_gap_s": float(np.mean(opt - oracle)),
-                                      "oracle_found": float(np.mean(opt <= oracle + 1e-9))},
-                "by_ac": by_ac,
+                "optimal_at_or_below": metrics[self.objective]["optimal_at_or_below"],
+                "optimal_vs_oracle": metrics[self.objective]["optimal_vs_oracle"],
+                "metrics": metrics, "exposure_unit": EXPOSURE_UNIT, "by_ac": by_ac,
                 "latency_s": {"mean": float(latency.mean()), "max": float(latency.max())},
                 "model": self.model, "tolerance_s": self.tolerance_s,
+                "exposure_tolerance": self.exposure_tolerance, "occupied": self.occupied,
                 "criterion": self.criterion, "settings": asdict(self.settings),
                 "sim_runs": self.runs, "elapsed_s": round(self.elapsed_s, 1), **self.extra}
 
+    def _metric(self, metric: str) -> dict[str, Any]:
+        """How optimal compares with the others and the oracle by one score."""
+        n = len(self.rows)
+        wins = {name: _at_or_below(self, metric, name) for name in (FIXED, RANDOM)}
+        wins["both"] = wins[FIXED] & wins[RANDOM]
+        opt, oracle = self.scores(OPTIMAL, metric), self.scores(ORACLE, metric)
+        ratio = opt / oracle
+        gap = opt - oracle
+        key = METRICS[metric]
+        truths = [np.array(list(r[f"true_{key}"].values()), dtype=float) for r in self.rows]
+        return {
+            "optimal_at_or_below": {k: float(v.mean()) for k, v in wins.items()},
+            "optimal_at_or_below_ci95": {k: wilson(int(v.sum()), n) for k, v in wins.items()},
+            "optimal_vs_oracle": {
+                "ratio_of_means": float(opt.mean() / oracle.mean()),
+                "mean_ratio": float(ratio.mean()), "ratio_std": float(ratio.std()),
+                "ratio_p90": float(np.percentile(ratio, 90)), "mean_gap": float(gap.mean()),
+                "gap_std": float(gap.std()), "oracle_found": float(np.mean(opt <= oracle + 1e-9)),
+                **({"mean_gap_s": float(gap.mean())} if metric == "mrt" else {})},
+            "cells_spread": float(np.mean([t.max() / t.min() - 1 if t.min() > 0 else np.nan
+                                           for t in truths])),
+            "indistinct": float(np.mean([np.ptp(t) <= 1e-9 for t in truths])),
+        }
+
+
+def _at_or_below(result: Evaluation, metric: str, other: str) -> np.ndarray:
+    return result.scores(OPTIMAL, metric) <= result.scores(other, metric) + 1e-9
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
+    """The 95 % Wilson interval of a share ``k`` of ``n`` (scenarios), as ``[low, high]``."""
+    if n == 0:
+        return [float("nan"), float("nan")]
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [round(float(centre - half), 4), round(float(centre + half), 4)]
+
+
+Cache = dict[tuple[Situation, Path], RunScore]
+
 
 def evaluate(placer: Placer, scenarios: Sequence[Scenario], settings: SimSettings = SimSettings(),
-             *, seed: int = 0, jobs: int = 1, progress: Progress | None = None) -> Evaluation:
+             *, seed: int = 0, jobs: int = 1, progress: Progress | None = None,
+             cache: Cache | None = None) -> Evaluation:
     """Run every strategy of every scenario in the sim (the module docstring).
 
     ``seed`` draws the random neighbours; ``jobs`` > 1 runs the sim trials in that many
-    processes. ``progress(done, total, text)`` is called after each sim run.
+    processes. ``progress(done, total, text)`` is called after each sim run. ``cache`` (a
+    dict, filled here) holds the runs of earlier evaluations with the same testbed and
+    ``settings``, keyed by (situation, path).
     """
     began = time.perf_counter()
     testbed = placer.testbed
+    occupied_sensors(testbed)  # an occupied cell without a sensor: said before any run
     optimal, fixed = Optimal(placer), FixedCorner(testbed)
     neighbour = RandomNeighbour(testbed, seed)
-    plans, jobs_list, index = [], [], {}
+    cache = {} if cache is None else cache
+    plans: list[tuple] = []
+    todo: dict[tuple[Situation, Path], None] = {}  # in order, each once
 
-    def need(situation: Situation, path: Path, key: int) -> None:
-        if (key, path) not in index:
-            index[(key, path)] = len(jobs_list)
-            jobs_list.append((situation, path))
+    def need(situation: Situation, path: Path) -> None:
+        if (situation, path) not in cache:
+            todo.setdefault((situation, path), None)
 
     for scenario in scenarios:
         s = scenario.situation
@@ -325,50 +434,73 @@ def evaluate(placer: Placer, scenarios: Sequence[Scenario], settings: SimSetting
                   FIXED: fixed.choose(s, scenario.index),
                   RANDOM: neighbour.choose(s, scenario.index)}
         latency = [d.latency_s for d in optimal.decisions]
-        predicted = optimal.decisions[0].predicted_mrt_s
+        first = optimal.decisions[0]
         candidates = placer.cells(replace(s, cough_times_s=s.cough_times_s[:1]))
         paths = {name: path_of(testbed, s, moves, settings) for name, moves in chosen.items()}
         every = {cell: path_of(testbed, s, [(0.0, cell)], settings) for cell in candidates}
         for path in (*paths.values(), *every.values()):
-            need(s, path, scenario.index)
-        plans.append((scenario, chosen, paths, every, latency, predicted))
+            need(s, path)
+        plans.append((scenario, chosen, paths, every, latency, first))
 
-    results = _run_all(testbed, settings, jobs_list, jobs, progress)
-    rows = []
-    for scenario, chosen, paths, every, latency, predicted in plans:
-        s, key = scenario.situation, scenario.index
-        truth = {cell: results[index[(key, path)]] for cell, path in every.items()}
-        best = min(truth.values(), key=lambda r: r[0])[0]
-        ties = [c for c, r in truth.items() if r[0] <= best + 1e-9]
-        here = s.purifier_cell
-        oracle_cell = min(ties, key=lambda c: (testbed.path_length_m(here, c, s.layout) or 0.0,
-                                               c)) if here is not None else ties[0]
-        row = {"index": key, "cough_cell": list(s.cough_cell), "orientation": s.orientation,
-               "ac": f"{s.ac_fan}@{s.ac_location}" if s.ac_power else "off",
-               "purifier_start": list(here) if here is not None else None,
-               "cough_times_s": list(s.cough_times_s), "latency_s": latency,
-               "true_mrt_s": {f"{r},{c}": v[0] for (r, c), v in truth.items()},
-               "predicted_mrt_s": {f"{r},{c}": v for (r, c), v in predicted.items()},
-               "strategies": {}}
-        for name, moves in chosen.items():
-            mrt_s, censored = results[index[(key, paths[name])]]
-            row["strategies"][name] = {"cells": [list(c) for _, c in moves], "mrt_s": mrt_s,
-                                       "censored": censored}
-        row["strategies"][ORACLE] = {"cells": [list(oracle_cell)], "mrt_s": best,
-                                     "censored": truth[oracle_cell][1]}
-        rows.append(row)
+    jobs_list = list(todo)
+    for job, result in zip(jobs_list, _run_all(testbed, settings, jobs_list, jobs, progress),
+                           strict=True):
+        cache[job] = result
+    rows = [_row(testbed, placer.objective, *plan, cache) for plan in plans]
     return Evaluation(list(scenarios), rows, settings, model=placer.model.name,
                       tolerance_s=placer.tolerance_s, criterion=placer.criterion,
-                      elapsed_s=time.perf_counter() - began, runs=len(jobs_list))
+                      elapsed_s=time.perf_counter() - began, runs=len(jobs_list),
+                      objective=placer.objective, exposure_tolerance=placer.exposure_tolerance,
+                      occupied=None if placer.occupied is None
+                      else [list(c) for c in placer.occupied],
+                      extra={"aerosol": testbed.aerosol, "calibration": testbed.calibration})
+
+
+def _row(testbed: Testbed, objective: str, scenario: Scenario, chosen: dict, paths: dict,
+         every: dict, latency: list[float], first: Any, cache: Cache) -> dict[str, Any]:
+    """One scenario's row: every candidate's true and predicted scores, each strategy's."""
+    s = scenario.situation
+    truth = {cell: cache[(s, path)] for cell, path in every.items()}
+    here = s.purifier_cell
+
+    def best_cell(key: str) -> Cell:
+        best = min(getattr(r, key) for r in truth.values())
+        ties = [c for c, r in truth.items() if getattr(r, key) <= best + 1e-9]
+        if here is None:
+            return ties[0]
+        return min(ties, key=lambda c: (testbed.path_length_m(here, c, s.layout) or 0.0, c))
+
+    oracle = {metric: best_cell(key) for metric, key in METRICS.items()}
+    row = {"index": scenario.index, "cough_cell": list(s.cough_cell),
+           "orientation": s.orientation,
+           "ac": f"{s.ac_fan}@{s.ac_location}" if s.ac_power else "off",
+           "purifier_start": list(here) if here is not None else None,
+           "cough_times_s": list(s.cough_times_s), "latency_s": latency,
+           "true_mrt_s": {f"{r},{c}": v.mrt_s for (r, c), v in truth.items()},
+           "true_exposure": {f"{r},{c}": v.exposure for (r, c), v in truth.items()},
+           "predicted_mrt_s": {f"{r},{c}": v for (r, c), v in first.predicted_mrt_s.items()},
+           "predicted_exposure": {f"{r},{c}": v
+                                  for (r, c), v in first.predicted_exposure.items()},
+           "strategies": {}}
+    for name, moves in chosen.items():
+        score = cache[(s, paths[name])]
+        row["strategies"][name] = {"cells": [list(c) for _, c in moves], "mrt_s": score.mrt_s,
+                                   "censored": score.censored, "exposure": score.exposure}
+    by_mrt, by_dose = truth[oracle["mrt"]], truth[oracle["exposure"]]
+    row["strategies"][ORACLE] = {
+        "cells": [list(oracle[objective])], "mrt_s": by_mrt.mrt_s,
+        "censored": by_mrt.censored, "exposure": by_dose.exposure,
+        "cells_by_metric": {m: list(c) for m, c in oracle.items()}}
+    return row
 
 
 def _run_all(testbed: Testbed, settings: SimSettings, jobs_list: list, jobs: int,
-             progress: Progress | None) -> list[tuple[float, bool]]:
+             progress: Progress | None) -> list[RunScore]:
     task = partial(run_path, testbed, settings)
     total = len(jobs_list)
-    out: list[tuple[float, bool]] = []
+    out: list[RunScore] = []
 
-    def tell(result: tuple[float, bool]) -> None:
+    def tell(result: RunScore) -> None:
         out.append(result)
         if progress is not None:
             progress(len(out), total, f"sim run {len(out)}/{total}")

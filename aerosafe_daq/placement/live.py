@@ -5,7 +5,9 @@ The engine (:class:`~aerosafe_daq.orchestrator.engine.Engine`, its ``placement``
 
 - :meth:`LivePlacement.begin` when a policy trial starts;
 - :meth:`LivePlacement.heard` for each cough heard, with where the purifier stands; it returns
-  the :class:`~.algorithm.Decision` the engine records and drives to. Today the cough is the
+  the :class:`~.algorithm.Decision` the engine records and drives to. It minimizes the
+  trial's ``objective`` (``purifier: {cell: policy, objective: exposure}``; unset: the
+  placer's, the paper's MRT). Today the cough is the
   engine's own cough event, taken as heard when the compressor valve closes (the cough is
   over). **The seam for the microphone**: a cough detector (DESIGN section 11, not built yet)
   makes a :class:`CoughHeard` with the time it heard the cough, ``source="microphone"`` and the
@@ -81,7 +83,7 @@ class LivePlacement:
             cough_times_s=tuple(round(t - first, 3) for t in self._coughs),
             ac_power=trial.ac.power, ac_fan=trial.ac.fan, ac_location=trial.ac.location,
             purifier_fan=trial.purifier.fan, layout=trial.layout)
-        decision = self.placer.decide(situation)
+        decision = self.placer.decide(situation, objective=trial.purifier.objective)
         self.decisions.append(decision)
         return decision
 

@@ -260,15 +260,17 @@ class Expander:
             self._problem(loc, f"this trial uses the purifier but the device profile lacks "
                           f"{' and '.join(repr(m) for m in missing)}", entry_loc)
         if self.model is None:
-            return PurifierState(True, _cell(spec.cell), spec.cell == "policy", spec.fan)
+            return PurifierState(True, _cell(spec.cell), spec.cell == "policy", spec.fan,
+                                 objective=spec.objective)
         fan = spec.fan if spec.fan is not None else max(self.model.levels)
         if fan not in self.model.cadr_m3_per_s:
             self._problem(_sub(loc, "fan"), f"purifier fan level {fan} is not one the "
                           f"{self.model.name} has ({', '.join(map(str, self.model.levels))})",
                           entry_loc)
-            return PurifierState(True, _cell(spec.cell), spec.cell == "policy", fan)
+            return PurifierState(True, _cell(spec.cell), spec.cell == "policy", fan,
+                                 objective=spec.objective)
         return PurifierState(True, _cell(spec.cell), spec.cell == "policy", fan,
-                             self.model.cadr_m3_per_s[fan])
+                             self.model.cadr_m3_per_s[fan], objective=spec.objective)
 
     def _cough(self, values: dict, entry_loc: Loc) -> tuple[CoughSequence | None, Loc | None]:
         own, own_loc = values.get("cough", (None, None))

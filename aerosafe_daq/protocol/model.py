@@ -82,6 +82,10 @@ class PurifierSpec(Model):
     """``[row, col]``, ``policy`` (placed live by the placement policy), or in a sweep ``all``."""
     fan: PositiveInt | None = None
     """Fan level of the purifier; its top level when unset."""
+    objective: Literal["mrt", "exposure"] | None = None
+    """What the live placement of ``cell: policy`` minimizes: ``mrt`` (the paper's residence
+    time, the default) or ``exposure`` (the time-integrated excess over the room, or over the
+    testbed's ``occupied`` cells)."""
 
     @model_validator(mode="after")
     def _consistent(self) -> PurifierSpec:
@@ -89,6 +93,8 @@ class PurifierSpec(Model):
             raise ValueError("a purifier that is on needs a cell: [row, col] or policy")
         if self.power == "off" and (self.cell is not None or self.fan is not None):
             raise ValueError("purifier cell or fan given but power is off")
+        if self.objective is not None and self.cell != "policy":
+            raise ValueError("objective is for the live placement: give it with cell: policy")
         return self
 
 

@@ -40,11 +40,15 @@ class PurifierState:
     """Placed live by the placement policy after the cough is heard."""
     fan: int | None = None
     cadr_m3_per_s: float = 0.0
+    objective: str | None = None
+    """What the live placement minimizes (``mrt``, ``exposure``); ``None``: the placer's own."""
 
     def label(self) -> str:
         if not self.power:
             return "off"
         where = "policy" if self.policy else f"{self.cell[0]},{self.cell[1]}"
+        if self.objective is not None:
+            where += f" ({self.objective})"
         return f"{where} f{self.fan}"
 
 

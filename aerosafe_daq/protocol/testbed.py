@@ -110,6 +110,10 @@ class Testbed(Model):
     furniture: list[Furniture] = []
     layouts: dict[str, list[Furniture]] = {}
     accessible: Literal["all"] | list[Cell] = "all"
+    occupied: list[Cell] = []
+    """Cells where people sit or stand (desks, a bed): the exposure objective of the placement
+    (``objective: exposure``) scores the excess over these cells, not the whole room. Empty:
+    the whole room. A person may share a cell with furniture or a rover."""
     agents: dict[Literal["cougher", "purifier"], Agent] = {}
     microphone: MicArray | None = None
     aerosol: str = "fog"
@@ -222,6 +226,14 @@ def check_testbed(testbed: Testbed, source: Source) -> list[Problem]:
     for i, outlet in enumerate(testbed.outlets):
         if not testbed.in_grid(outlet.cell):
             problems.append(source.problem(("outlets", i, "cell"), _outside(testbed, outlet.cell)))
+    seen_cells: set[tuple[int, int]] = set()
+    for i, cell in enumerate(testbed.occupied):
+        if not testbed.in_grid(cell):
+            problems.append(source.problem(("occupied", i), f"occupied {_outside(testbed, cell)}"))
+        elif cell in seen_cells:
+            problems.append(source.problem(("occupied", i),
+                                           f"occupied cell {list(cell)} is listed twice"))
+        seen_cells.add(cell)
     if isinstance(testbed.accessible, list):
         for i, cell in enumerate(testbed.accessible):
             if not testbed.in_grid(cell):

@@ -43,7 +43,27 @@ def test_place_prints_the_grid_of_predicted_mrts_and_the_chosen_cell(model_dir):
     assert f"chosen cell {decision['cell']}" in result.output
 
 
+def test_place_by_exposure_over_the_occupied_cells(model_dir, lab):
+    seated = lab.write("testbeds/seated.yaml", (lab.root / "testbeds" / "chamber-3x3.yaml")
+                       .read_text() + "occupied: [[2, 2]]\n")
+    args = ["place", "--model", model_dir, "--cough-cell", "1,1", "--orientation", "N",
+            "--purifier-at", "0,0", "--objective", "exposure"]
+    result = invoke(*args, "--testbed", seated)
+    assert result.exit_code == 0, result.output
+    assert "predicted exposure over the occupied cells 2,2 (ug s/m3)" in result.output
+    assert "lowest predicted occupied-cell exposure" in result.output
+    room = json.loads(invoke(*args, "--testbed", TESTBED, "--json").output)
+    seat = json.loads(invoke(*args, "--testbed", seated, "--json").output)
+    assert room["objective"] == "exposure" and room["occupied"] is None
+    assert seat["occupied"] == [[2, 2]] and seat["predicted_exposure"] != room[
+        "predicted_exposure"]
+    assert room["predicted_exposure"].keys() == room["predicted_mrt_s"].keys()
+    assert room["cell"] == [2, 1]  # the cell the cough faces takes the plume first
+
+
 @pytest.mark.parametrize(("args", "message"), [
+    (["--objective", "dose"], "--objective 'dose': use one of mrt, exposure"),
+    (["--exposure-tolerance", "-1"], "--exposure-tolerance -1: use 0 or more"),
     (["--cough-cell", "5,5"], "--cough-cell: cell [5, 5] is outside the 3 x 3 grid"),
     (["--cough-cell", "one"], "--cough-cell 'one': write ROW,COL"),
     (["--purifier-at", "1,9"], "--purifier-at: cell [1, 9] is outside"),
@@ -93,6 +113,24 @@ def test_evaluate_placement_runs_the_strategies_in_the_sim(model_dir, tmp_path):
     assert len(saved["scenarios"][0]["true_mrt_s"]) == 8
 
 
+def test_evaluate_placement_by_exposure_scores_each_strategy_by_both(model_dir, tmp_path):
+    result = invoke("evaluate", "placement", "--model", model_dir, "--scenarios", "1",
+                    "--resolution", "0.3", "--json", "--out", tmp_path, "--testbed", TESTBED,
+                    "--objective", "exposure", "--aerosol", "respiratory")
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["objective"] == "exposure" and summary["aerosol"] == "respiratory"
+    strategies = summary["strategies"]
+    assert all({"mrt_s", "exposure"} <= set(s) for s in strategies.values())
+    assert all(s["exposure"] >= strategies["oracle"]["exposure"] for s in strategies.values())
+    assert all(s["mrt_s"] >= strategies["oracle"]["mrt_s"] for s in strategies.values())
+    assert set(summary["metrics"]) == {"mrt", "exposure"}
+    assert summary["optimal_at_or_below"] == summary["metrics"]["exposure"]["optimal_at_or_below"]
+    saved = json.loads((tmp_path / "placement-single-exposure.json").read_text())
+    assert len(saved["scenarios"][0]["true_exposure"]) == 8
+    assert (tmp_path / "placement-single-exposure.png").exists()
+
+
 def test_evaluate_placement_takes_one_or_three_coughs(model_dir, tmp_path):
     result = invoke("evaluate", "placement", "--model", model_dir, "--coughs", "2",
                     "--testbed", TESTBED)
@@ -135,6 +173,19 @@ def test_a_policy_trial_moves_the_purifier_where_algorithm_1_says(lab, model_dir
     trial = session.trials.iloc[0]
     assert bool(trial["purifier_policy"]) and trial["status"] == "done"
     assert [trial["purifier_row"], trial["purifier_col"]] == cell
+
+
+def test_a_policy_trial_by_exposure_records_its_objective(lab, model_dir):
+    protocol = lab.write("live.yaml", POLICY.replace("{cell: policy, fan: 3}",
+                                                     "{cell: policy, fan: 3, objective: exposure}"))
+    out = lab.root / "session"
+    result = invoke("run", protocol, "--out", out, "--placement-model", model_dir)
+    assert result.exit_code == 0, result.output
+    events = Session(out).events
+    decisions = events[(events.source == "placement") & (events.kind == "decision")]
+    first = json.loads(decisions["value"].iloc[0])
+    assert first["objective"] == "exposure" and len(first["predicted_exposure"]) == 8
+    assert "exposure" in first["reason"]
 
 
 def test_run_refuses_a_missing_placement_model_before_anything_moves(lab, tmp_path):

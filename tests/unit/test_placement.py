@@ -219,13 +219,18 @@ def test_settings_are_checked():
         SimSettings(resolution_m=2.0)
 
 
-def _row(ac: str, opt: float, fixed: float, rnd: float, oracle: float) -> dict:
-    def entry(v):
-        return {"cells": [[0, 0]], "mrt_s": v, "censored": False}
+def _row(ac: str, opt: float, fixed: float, rnd: float, oracle: float,
+         exposure: tuple[float, float, float, float] = (1.0, 2.0, 3.0, 1.0)) -> dict:
+    def entry(v, dose):
+        return {"cells": [[0, 0]], "mrt_s": v, "censored": False, "exposure": dose}
 
+    names = ("optimal", "fixed-corner", "random-neighbour", "oracle")
+    values = (opt, fixed, rnd, oracle)
     return {"ac": ac, "cough_times_s": [0.0], "latency_s": [0.01],
-            "strategies": {"optimal": entry(opt), "fixed-corner": entry(fixed),
-                           "random-neighbour": entry(rnd), "oracle": entry(oracle)}}
+            "true_mrt_s": {"0,0": oracle, "0,1": max(values)},
+            "true_exposure": {"0,0": exposure[3], "0,1": max(exposure)},
+            "strategies": {n: entry(v, d) for n, v, d in zip(names, values, exposure,
+                                                             strict=True)}}
 
 
 def test_the_summary_counts_scenarios_where_optimal_is_at_or_below_the_others():
