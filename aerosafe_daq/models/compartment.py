@@ -29,20 +29,25 @@ With the rate matrix ``A`` of a condition (AC state and location, purifier cell 
 are the mean of ``C`` over each sample's bin ``[t - step/2, t + step/2)`` (how
 :func:`~aerosafe_daq.models.data.load_trials` averages the 1 Hz data), also in closed form.
 The rates are fitted by :func:`scipy.optimize.differential_evolution` (seeded, vectorized
-over the population) on purifier-off trials, minimizing the MSE of ``s asinh(y / s)`` of the
-normalized excess (``tail_scale`` ``s``; the plain MSE with ``tail_scale=None``); rates are
-searched in log10.
+over the population; rates searched in log10) on purifier-off trials, then polished by
+L-BFGS-B. The objective (:class:`Objective`) is a weighted squared error of the normalized
+excess with weights fixed before the search (:func:`tail_weights`: the tails that set the MRT
+weigh as much as the peaks, as in ``s asinh(y / s)``, without transforming the noisy samples,
+which biased the fit), divided by the weighted square of the data (a scale of one whatever the
+normalization; the polish's tolerances are absolute).
 """
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import Any, Self
 
 import numpy as np
 import pandas as pd
+from threadpoolctl import ThreadpoolController
 
 from .base import Estimator, ModelError, Progress, register
 from .data import HEADINGS, GridSpec, Normalization, Trials
@@ -269,6 +274,10 @@ class _Problem:
 
     def predict(self, x: np.ndarray, t_s: np.ndarray, half_s: float) -> np.ndarray:
         """(P, N, C, T) for search vectors ``x`` (D, P)."""
+        with _blas().limit(limits=1, user_api="blas"):  # BLAS threads only slow products of
+            return self._predict(x, t_s, half_s)  # this size (13x on two busy cores)
+
+    def _predict(self, x: np.ndarray, t_s: np.ndarray, half_s: float) -> np.ndarray:
         r = self.layout.decode(x)
         a0 = self.matrices(r)
         p, k, c, _ = a0.shape
@@ -387,6 +396,71 @@ def _sink(grid: GridSpec, c: Condition) -> np.ndarray:
     return out
 
 
+# ---- the objective ----------------------------------------------------------------------
+def tail_weights(y: np.ndarray, delta: np.ndarray, tail_scale: float | None) -> np.ndarray:
+    """(N, C, T) weights of the tail-aware objective, ``1 / (1 + (r / s)^2)``, fixed before
+    the search.
+
+    ``r`` is the level of the curve at each sample read from its two neighbours in time (not
+    from the sample itself, so a sample's own noise does not set its weight: squashing the
+    noisy data, ``asinh(y / s)``, or weighting by it, biases the fit), ``s`` the larger of
+    ``tail_scale`` and the trial's return threshold ``delta`` (N, C) in that cell (below
+    ``delta``, three times the noise, a curve is noise and cannot weigh more than the
+    peaks). Weighted so, the squared error is that of ``s asinh(y / s)`` to first order:
+    linear below ``s``, relative above. ``tail_scale`` None: all ones.
+    """
+    y = np.asarray(y, dtype=float)
+    if not tail_scale:
+        return np.ones_like(y)
+    pad = np.pad(y, [(0, 0)] * (y.ndim - 1) + [(1, 1)], constant_values=np.nan)
+    sides = np.stack([pad[..., :-2], pad[..., 2:]])
+    ok = np.isfinite(sides)
+    level = np.where(ok, sides, 0.0).sum(axis=0) / np.maximum(ok.sum(axis=0), 1)
+    s = np.fmax(tail_scale, np.asarray(delta, dtype=float))[..., None]
+    return 1.0 / (1.0 + (np.clip(level, 0.0, None) / s) ** 2)
+
+
+class Objective:
+    """The DE objective of some trials: the weighted squared error of the normalized excess
+    over the valid samples (weights :func:`tail_weights`), divided by the weighted square of
+    the data, so a fit is judged on a scale of one whatever the data's normalization (the
+    polish's tolerances are absolute). Call it with search vectors ``x`` (D, P) -> (P,)
+    (``x`` (D,) -> a float); :meth:`of` takes predictions (..., N, C, T) from anywhere, e.g.
+    :func:`solve_ivp_reference`. ``evaluations`` counts the vectors seen."""
+
+    def __init__(self, problem: _Problem, trials: Trials, half_s: float,
+                 tail_scale: float | None):
+        self.problem, self.half_s = problem, half_s
+        self.t_s = np.asarray(trials.t_s, dtype=float)
+        ok = np.isfinite(trials.y)
+        self.target = np.where(ok, trials.y, 0.0)
+        weight = np.where(ok, tail_weights(trials.y, trials.delta, tail_scale), 0.0)
+        self.root_weight = np.sqrt(weight)
+        self.scale = float(np.sum(weight * self.target ** 2)) or 1.0
+        self.evaluations = 0
+
+    def of(self, pred: np.ndarray) -> np.ndarray | float:
+        err = (np.asarray(pred, dtype=float) - self.target) * self.root_weight
+        out = np.einsum("...nct,...nct->...", err, err) / self.scale
+        out = np.where(np.isfinite(out), out, np.inf)
+        return out if out.ndim else float(out)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray | float:
+        x = np.asarray(x, dtype=float)
+        xs = x[:, None] if x.ndim == 1 else x
+        self.evaluations += xs.shape[1]
+        out = np.empty(xs.shape[1])
+        for i in range(0, xs.shape[1], POP_CHUNK):
+            out[i:i + POP_CHUNK] = self.of(self.problem.predict(xs[:, i:i + POP_CHUNK],
+                                                                 self.t_s, self.half_s))
+        return float(out[0]) if x.ndim == 1 else out
+
+
+@cache
+def _blas() -> ThreadpoolController:
+    return ThreadpoolController()
+
+
 # ---- the estimator ----------------------------------------------------------------------
 @register
 class CompartmentModel(Estimator):
@@ -396,14 +470,14 @@ class CompartmentModel(Estimator):
     population per parameter), ``tol`` (DE relative tolerance), ``polish`` (an L-BFGS-B step at
     the end), ``bin_average`` (predict bin means like the data, else point values),
     ``purifier_off_only`` (fit only on trials with the purifier off, as the paper does),
-    ``tail_scale`` (a scale ``s``, 3e-4 by default: the objective is the MSE of
-    ``s asinh(y / s)``, linear below ``s`` and logarithmic above, so the decay tails that set
-    the MRT weigh as much as the peaks; ``s`` is about the trials' return threshold delta.
-    ``None``: the MSE of the normalized excess ``y`` itself. On the sim corpus' five folds the
-    tail-aware fit has a held-out MRTE of 26.6 s against 56.6 s, at about 1.6x the MSE).
+    ``tail_scale`` (a scale ``s``, 3e-4 by default, the least of :func:`tail_weights`: the
+    squared error is weighted as that of ``s asinh(y / s)``, linear below ``s`` and relative
+    above, so the decay tails that set the MRT weigh as much as the peaks; where a trial's
+    return threshold ``delta`` is larger, ``delta``. ``None``: the plain squared error).
 
     Learned: ``rates_`` (named rates, 1/s), ``x_`` (the search vector), ``layout_``, ``fit_``
-    (final objective, evaluations, generations, trials used).
+    (the final objective, the plain MSE of the fit on its trials, evaluations, generations,
+    trials used).
     """
 
     name = "compartment"
@@ -450,7 +524,8 @@ class CompartmentModel(Estimator):
         def report(intermediate_result: Any) -> None:
             generation[0] += 1
             if progress is not None:
-                progress(generation[0], self.maxiter, f"mse {float(intermediate_result.fun):.4g}")
+                progress(generation[0], self.maxiter,
+                         f"objective {float(intermediate_result.fun):.4g}")
 
         result = differential_evolution(
             objective, layout.bounds(), seed=self.seed, maxiter=self.maxiter,
@@ -461,8 +536,12 @@ class CompartmentModel(Estimator):
         self.x_ = np.asarray(result.x, dtype=float)
         self.rates_ = rates_to_dict(layout, self.x_, trials.grid)
         if progress is not None:
-            progress(self.maxiter, self.maxiter, f"done: mse {float(result.fun):.4g}")
-        self.fit_ = {"mse": float(result.fun), "evaluations": objective.evaluations,
+            progress(self.maxiter, self.maxiter, f"done: objective {float(result.fun):.4g}")
+        pred = problem.predict(self.x_[:, None], objective.t_s, objective.half_s)[0]
+        ok = np.isfinite(train.y)
+        self.fit_ = {"objective": float(result.fun),
+                     "mse": float(np.mean((pred[ok] - train.y[ok]) ** 2)) if ok.any() else
+                     float("nan"), "evaluations": objective.evaluations,
                      "generations": int(result.nit), "n_trials": len(train)}
         return self
 
@@ -475,34 +554,16 @@ class CompartmentModel(Estimator):
                              "the data has none")
         return trials.subset(off)
 
-    def objective(self, trials: Trials, *, half_s: float | None = None):
-        """The problem and the vectorized DE objective of ``trials``: x (D, P) -> MSE (P,)
-        on normalized excess over the valid points (x (D,) -> a float)."""
+    def objective(self, trials: Trials, *, half_s: float | None = None
+                  ) -> tuple[_Problem, Objective]:
+        """The problem and the DE objective of ``trials`` (:class:`Objective`), the exact
+        solution on the trials' time base (``half_s``: the bin half-width, by default the
+        model's)."""
         layout = _layout_for(trials)
         problem = _Problem(trials.grid, trials.conditions, layout)
         t_s = np.asarray(trials.t_s, dtype=float)
         h = self._half_bin(t_s) if half_s is None else half_s
-        ok = np.isfinite(trials.y)
-        scale = self.tail_scale
-        squash = (lambda y: y) if not scale else (lambda y: scale * np.arcsinh(y / scale))
-        target = squash(np.where(ok, trials.y, 0.0))
-        count = max(int(ok.sum()), 1)
-
-        def objective(x: np.ndarray) -> np.ndarray | float:
-            x = np.asarray(x, dtype=float)
-            single = x.ndim == 1
-            xs = x[:, None] if single else x
-            objective.evaluations += xs.shape[1]
-            out = np.empty(xs.shape[1])
-            for i in range(0, xs.shape[1], POP_CHUNK):
-                pred = problem.predict(xs[:, i:i + POP_CHUNK], t_s, h)
-                err = np.where(ok, squash(pred) - target, 0.0)
-                out[i:i + POP_CHUNK] = np.einsum("pnct,pnct->p", err, err) / count
-            out[~np.isfinite(out)] = np.inf
-            return float(out[0]) if single else out
-
-        objective.evaluations = 0
-        return problem, objective
+        return problem, Objective(problem, trials, h, self.tail_scale)
 
     def _half_bin(self, t_s: np.ndarray) -> float:
         if not self.bin_average:

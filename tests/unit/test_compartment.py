@@ -8,6 +8,9 @@ from dataclasses import replace
 import numpy as np
 import pandas as pd
 import pytest
+from scipy.linalg import expm
+from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
 
 from aerosafe_daq.models import (
     REGISTRY,
@@ -19,7 +22,13 @@ from aerosafe_daq.models import (
     mrt,
     save_model,
 )
-from aerosafe_daq.models.compartment import CompartmentModel, jet_matrix, laplacian
+from aerosafe_daq.models.compartment import (
+    CompartmentModel,
+    jet_matrix,
+    laplacian,
+    rates_to_dict,
+    tail_weights,
+)
 from tests.model_fixtures import GRID, RATES
 
 T_S = np.arange(0.0, 601.0, 10.0)
@@ -45,10 +54,51 @@ def mixed() -> pd.DataFrame:
 
 def synthetic(model: CompartmentModel, frame: pd.DataFrame, noise: float, seed: int = 0
               ) -> Trials:
+    return noisy(model.predict(frame, T_S), frame, noise, seed)
+
+
+def noisy(curves: np.ndarray, frame: pd.DataFrame, noise: float, seed: int = 0) -> Trials:
     rng = np.random.default_rng(seed)
-    y = model.predict(frame, T_S) + rng.normal(0.0, noise, (len(frame), 9, T_S.size))
+    y = curves + rng.normal(0.0, noise, curves.shape)
     delta = np.full((len(frame), 9), 3 * max(noise, 1e-3))
     return Trials(T_S, y, delta, mrt(T_S, y, delta), frame, GRID, Normalization("pm2_5", 1000.0))
+
+
+def paper_curves(rates: dict, frame: pd.DataFrame, half_s: float = 5.0) -> np.ndarray:
+    """(N, C, T) bin means over ``[t - h, t + h)`` of the module docstring's equation, written
+    out again here as ``dC/dt = A C`` and solved by ``expm`` (none of the model's solver):
+    the data a fit must recover the rates from."""
+    with threadpool_limits(1):  # 9x9 products: BLAS threads slow them 100x on busy cores
+        return _paper_curves(rates, frame, half_s)
+
+
+def _paper_curves(rates: dict, frame: pd.DataFrame, half_s: float) -> np.ndarray:
+    out = np.zeros((len(frame), 9, T_S.size))
+    vc = GRID.cell_volume_m3
+    for n, r in enumerate(frame.itertuples(index=False)):
+        state = r.ac_fan if r.ac_power and r.ac_fan != "off" else "off"
+        a0 = rates["exchange_per_s"][state] * laplacian(GRID)
+        if state != "off":
+            flow_per_s = GRID.ac_fans_m3_h[state] / 3600 / vc
+            a0 = a0 + rates["jet_gain"] * flow_per_s * jet_matrix(GRID, r.ac_location)
+        if r.purifier_fan > 0:
+            cell = GRID.cell(r.purifier_row, r.purifier_col)
+            a0[cell, cell] -= GRID.purifier_cadr_m3_h[r.purifier_fan] / 3600 / vc
+        cough = GRID.cell(r.cough_row, r.cough_col)
+        faced = GRID.faced_cell(r.cough_row, r.cough_col, r.orientation)
+        b = np.zeros(9)
+        b[cough] += rates["source_mass"] * rates["source_share"]
+        b[cough if faced is None else faced] += rates["source_mass"] * (1 - rates["source_share"])
+        v, loss = rates["volatile_share"], rates["loss_per_s"][state]
+        for share, rate in ((1 - v, loss), (v, loss + rates["evaporation_per_s"])):
+            a = a0 - rate * np.eye(9)
+            for tk in r.cough_times_s:
+                for j, t in enumerate(T_S):
+                    lo, hi = max(t - half_s, tk), t + half_s
+                    if hi > tk:  # int_lo^hi expm(a (s - tk)) b ds, a invertible (rate > 0)
+                        grown = expm(a * (hi - tk)) - expm(a * (lo - tk))
+                        out[n, :, j] += share * np.linalg.solve(a, grown @ b) / (2 * half_s)
+    return out
 
 
 def random_conditions(n: int, seed: int = 0) -> pd.DataFrame:
@@ -125,20 +175,99 @@ def test_a_purifier_lowers_the_curve_most_in_its_cell_even_where_never_seen():
     assert y_on.sum() < y_low.sum() < y_off.sum()
 
 
-def test_fit_recovers_known_rates_from_noisy_synthetic_trials():
+# fast loss and a small release: many samples are at the noise, which is 3x the tail scale
+FAST = {"exchange_per_s": {"off": 0.004, "low": 0.01, "high": 0.02},
+        "loss_per_s": {"off": 0.02, "low": 0.03, "high": 0.045}, "jet_gain": 2.0,
+        "volatile_share": 0.6, "evaporation_per_s": 0.05, "source_share": 0.35,
+        "source_mass": 0.6}
+
+
+def relative_errors(got: dict, true: dict) -> dict[str, float]:
+    out = {f"{k}[{s}]": got[k][s] / v - 1 for k in ("exchange_per_s", "loss_per_s")
+           for s, v in true[k].items()}
+    out.update({k: got[k] / true[k] - 1 for k in ("jet_gain", "volatile_share",
+                                                  "evaporation_per_s", "source_share",
+                                                  "source_mass")})
+    return out
+
+
+def test_the_paper_curves_of_this_file_are_the_models():
+    truth = CompartmentModel.from_rates(GRID, RATES, t_s=T_S)
+    np.testing.assert_allclose(truth.predict(mixed()), paper_curves(RATES, mixed()),
+                               rtol=1e-6, atol=1e-9)
+
+
+def test_fit_recovers_every_generating_rate_within_10_percent():
+    frame = random_conditions(24)
+    trials = noisy(paper_curves(RATES, frame), frame, noise=0.002)
+    model = CompartmentModel().fit(trials)  # the defaults: the tail-aware objective
+    errors = relative_errors(model.rates_, RATES)
+    assert max(abs(e) for e in errors.values()) < 0.10, errors
+    assert model.fit_["mse"] < 1.1 * 0.002 ** 2  # the noise's, no more
+    assert model.fit_["n_trials"] == 24
+
+
+def test_the_objective_of_noisy_trials_is_least_at_the_generating_rates():
+    # squashing the noisy samples (asinh(y / s), s below the noise) moved this minimum by
+    # 15 to 25 % in the loss, evaporation and mixing rates
+    truth = CompartmentModel.from_rates(GRID, FAST, t_s=T_S)
+    trials = synthetic(truth, random_conditions(100), noise=0.001)
+    problem, objective = CompartmentModel().objective(trials)
+    names = problem.layout.names
+    x_true = np.array([truth.x_[truth.layout_.names.index(n)] for n in names])
+    start = objective(x_true)  # L-BFGS-B's tolerances are absolute: the same scale for any
+    best = minimize(lambda x: objective(x) / start, x_true, method="L-BFGS-B",
+                    bounds=problem.layout.bounds())
+    errors = relative_errors(rates_to_dict(problem.layout, best.x, GRID), FAST)
+    assert max(abs(e) for e in errors.values()) < 0.10, errors
+
+
+def test_the_objective_is_the_same_through_the_exact_solution_and_solve_ivp():
+    truth = CompartmentModel.from_rates(GRID, RATES, t_s=T_S)
+    trials = synthetic(truth, mixed(), noise=0.002)
+    _, objective = truth.objective(trials)
+    wrong = truth.x_ + 0.1  # away from the truth, so that the curves, not the noise, count
+    ivp_model = CompartmentModel.from_rates(GRID, truth.rates_, t_s=T_S)
+    ivp_model.x_ = wrong
+    assert objective.of(ivp_model.predict_ivp(trials.conditions)) == pytest.approx(
+        objective(wrong), rel=1e-6)
+    assert objective(wrong) > 3 * objective(truth.x_)
+
+
+def test_the_objective_does_not_depend_on_the_normalization():
+    truth = CompartmentModel.from_rates(GRID, RATES, t_s=T_S)
+    trials = synthetic(truth, random_conditions(6), noise=0.002)
+    _, objective = truth.objective(trials)
+    small = replace(trials, y=trials.y * 1e-3, delta=trials.delta * 1e-3)
+    problem, small_objective = CompartmentModel(tail_scale=3e-7).objective(small)
+    x = truth.x_ + 0.05
+    x_small = x.copy()
+    x_small[problem.layout.names.index("source_mass")] -= 3.0  # log10
+    assert small_objective(x_small) == pytest.approx(objective(x), rel=1e-9)
+    assert 0.01 < objective(x) < 10  # of order one, whatever the scale of y
+
+
+def test_tail_weights_come_from_the_neighbours_and_never_undercut_delta():
+    y = np.array([[[0.0, 0.3, 0.1, 0.02, np.nan, 0.01]]])
+    delta = np.array([[0.01]])
+    w = tail_weights(y, delta, 0.001)
+    level = np.array([0.3, 0.05, 0.16, 0.1, 0.015, 0.0])  # mean of the valid neighbours
+    np.testing.assert_allclose(w[0, 0], 1 / (1 + (level / 0.01) ** 2))
+    bumped = y.copy()
+    bumped[0, 0, 2] = 5.0  # a sample's own value does not set its weight
+    assert tail_weights(bumped, delta, 0.001)[0, 0, 2] == w[0, 0, 2]
+    np.testing.assert_allclose(tail_weights(y, delta, 0.1)[0, 0], 1 / (1 + (level / 0.1) ** 2))
+    np.testing.assert_array_equal(tail_weights(y, delta, None), np.ones_like(y))
+
+
+def test_the_plain_mse_fit_recovers_known_rates_from_noisy_synthetic_trials():
     truth = CompartmentModel.from_rates(GRID, RATES, t_s=T_S)
     frame = random_conditions(40)
     trials = synthetic(truth, frame, noise=0.002)
-    # the linear MSE (tail_scale None), so that the fit's MSE can be held against the noise's
     model = CompartmentModel(seed=1, maxiter=60, popsize=6, tail_scale=None).fit(trials)
-    got = model.rates_
-    for state in ("off", "low", "high"):
-        assert got["exchange_per_s"][state] == pytest.approx(RATES["exchange_per_s"][state],
-                                                             rel=0.2)
-        assert got["loss_per_s"][state] == pytest.approx(RATES["loss_per_s"][state], rel=0.2)
-    for key in ("source_mass", "source_share", "volatile_share", "jet_gain"):
-        assert got[key] == pytest.approx(RATES[key], rel=0.15), key
-    assert model.fit_["mse"] < 1.5 * 0.002 ** 2
+    errors = relative_errors(model.rates_, RATES)
+    assert max(abs(e) for e in errors.values()) < 0.10, errors
+    assert model.fit_["mse"] < 1.1 * 0.002 ** 2
     assert model.fit_["n_trials"] == 40
 
 
