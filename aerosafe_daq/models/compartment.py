@@ -30,11 +30,11 @@ are the mean of ``C`` over each sample's bin ``[t - step/2, t + step/2)`` (how
 :func:`~aerosafe_daq.models.data.load_trials` averages the 1 Hz data), also in closed form.
 The rates are fitted by :func:`scipy.optimize.differential_evolution` (seeded, vectorized
 over the population; rates searched in log10) on purifier-off trials, then polished by
-L-BFGS-B. The objective (:class:`Objective`) is a weighted squared error of the normalized
-excess with weights fixed before the search (:func:`tail_weights`: the tails that set the MRT
-weigh as much as the peaks, as in ``s asinh(y / s)``, without transforming the noisy samples,
-which biased the fit), divided by the weighted square of the data (a scale of one whatever the
-normalization; the polish's tolerances are absolute).
+L-BFGS-B. The objective (:class:`Objective`) is a deviance that weighs the decay tails that
+set the MRT as much as the peaks, like the squared error of ``s asinh(y / s)``, but whose
+slope is nought on average at the true curve whatever the noise (a quasi-likelihood: the
+noisy samples are not transformed), divided by that of curves of zeros (a scale of one
+whatever the normalization; the polish's tolerances are absolute).
 """
 
 from __future__ import annotations
@@ -397,51 +397,58 @@ def _sink(grid: GridSpec, c: Condition) -> np.ndarray:
 
 
 # ---- the objective ----------------------------------------------------------------------
-def tail_weights(y: np.ndarray, delta: np.ndarray, tail_scale: float | None) -> np.ndarray:
-    """(N, C, T) weights of the tail-aware objective, ``1 / (1 + (r / s)^2)``, fixed before
-    the search.
-
-    ``r`` is the level of the curve at each sample read from its two neighbours in time (not
-    from the sample itself, so a sample's own noise does not set its weight: squashing the
-    noisy data, ``asinh(y / s)``, or weighting by it, biases the fit), ``s`` the larger of
-    ``tail_scale`` and the trial's return threshold ``delta`` (N, C) in that cell (below
-    ``delta``, three times the noise, a curve is noise and cannot weigh more than the
-    peaks). Weighted so, the squared error is that of ``s asinh(y / s)`` to first order:
-    linear below ``s``, relative above. ``tail_scale`` None: all ones.
-    """
-    y = np.asarray(y, dtype=float)
-    if not tail_scale:
-        return np.ones_like(y)
-    pad = np.pad(y, [(0, 0)] * (y.ndim - 1) + [(1, 1)], constant_values=np.nan)
-    sides = np.stack([pad[..., :-2], pad[..., 2:]])
-    ok = np.isfinite(sides)
-    level = np.where(ok, sides, 0.0).sum(axis=0) / np.maximum(ok.sum(axis=0), 1)
-    s = np.fmax(tail_scale, np.asarray(delta, dtype=float))[..., None]
-    return 1.0 / (1.0 + (np.clip(level, 0.0, None) / s) ** 2)
-
-
 class Objective:
-    """The DE objective of some trials: the weighted squared error of the normalized excess
-    over the valid samples (weights :func:`tail_weights`), divided by the weighted square of
-    the data, so a fit is judged on a scale of one whatever the data's normalization (the
-    polish's tolerances are absolute). Call it with search vectors ``x`` (D, P) -> (P,)
-    (``x`` (D,) -> a float); :meth:`of` takes predictions (..., N, C, T) from anywhere, e.g.
-    :func:`solve_ivp_reference`. ``evaluations`` counts the vectors seen."""
+    """The DE objective of some trials: the mean tail deviance of the curves over the valid
+    samples, divided by that of curves of zeros (a scale of one whatever the normalization:
+    the polish's tolerances are absolute).
+
+    The tail deviance of a prediction ``p`` of a sample ``y`` is the Gamma deviance of the
+    excess plus ``s``, ``a - 1 - ln a`` with ``a = (y + s) / (p + s)``: about
+    ``(p - y)^2 / 2 s^2`` below ``s`` and relative above, so the decay tails that set the MRT
+    weigh as much as the peaks, as with ``asinh(y / s)``. Its slope in ``p`` is
+    ``(p - y) / (p + s)^2``, the quasi-likelihood of a variance ``(s + p)^2`` taken at the
+    *prediction*: nought on average at the true curve whatever the noise, where the squared
+    error of ``asinh`` of the noisy samples is not (``E asinh(y + e) != asinh(y)``: it
+    moved the rates by tens of percent wherever the noise was above ``s``). ``s`` is
+    ``tail_scale``, or the trial's return threshold ``delta`` in that cell where larger (the
+    noise must not set the weights). For a sample below ``-s`` (noise) ``a`` has no
+    logarithm: the deviance there is its part that depends on ``p``, less its least over
+    ``p >= 0``. ``tail_scale`` None: the squared error.
+
+    Call it with search vectors ``x`` (D, P) -> (P,) (``x`` (D,) -> a float); :meth:`of`
+    takes curves (..., N, C, T) from anywhere, e.g. :func:`solve_ivp_reference`.
+    ``evaluations`` counts the vectors seen.
+    """
 
     def __init__(self, problem: _Problem, trials: Trials, half_s: float,
                  tail_scale: float | None):
         self.problem, self.half_s = problem, half_s
         self.t_s = np.asarray(trials.t_s, dtype=float)
-        ok = np.isfinite(trials.y)
-        self.target = np.where(ok, trials.y, 0.0)
-        weight = np.where(ok, tail_weights(trials.y, trials.delta, tail_scale), 0.0)
-        self.root_weight = np.sqrt(weight)
-        self.scale = float(np.sum(weight * self.target ** 2)) or 1.0
+        self.valid = np.isfinite(trials.y)
+        self.target = np.where(self.valid, trials.y, 0.0)
+        self.shift = None if not tail_scale else \
+            np.fmax(tail_scale, np.asarray(trials.delta, dtype=float))[..., None]
+        if self.shift is not None:  # -ln(p + s) + (y + s) / (p + s), least at p = max(y, 0)
+            self._top = self.target + self.shift
+            least = np.maximum(self.target, 0.0) + self.shift
+            self._least = self._top / least + np.log(least)
+        self.scale = float(self.deviance(np.zeros_like(self.target)).sum()) or 1.0
         self.evaluations = 0
 
+    def deviance(self, pred: np.ndarray) -> np.ndarray:
+        """(..., N, C, T) of curves ``pred``: each sample's deviance (0 where it is NaN)."""
+        pred = np.asarray(pred, dtype=float)
+        if self.shift is None:
+            out = (pred - self.target) ** 2
+        else:
+            q = np.maximum(pred, 0.0) + self.shift  # a curve below zero (rounding) is zero
+            out = np.log(q)
+            out += np.divide(self._top, q, out=q)
+            out -= self._least
+        return np.where(self.valid, out, 0.0)
+
     def of(self, pred: np.ndarray) -> np.ndarray | float:
-        err = (np.asarray(pred, dtype=float) - self.target) * self.root_weight
-        out = np.einsum("...nct,...nct->...", err, err) / self.scale
+        out = self.deviance(pred).sum(axis=(-3, -2, -1)) / self.scale
         out = np.where(np.isfinite(out), out, np.inf)
         return out if out.ndim else float(out)
 
@@ -470,10 +477,10 @@ class CompartmentModel(Estimator):
     population per parameter), ``tol`` (DE relative tolerance), ``polish`` (an L-BFGS-B step at
     the end), ``bin_average`` (predict bin means like the data, else point values),
     ``purifier_off_only`` (fit only on trials with the purifier off, as the paper does),
-    ``tail_scale`` (a scale ``s``, 3e-4 by default, the least of :func:`tail_weights`: the
-    squared error is weighted as that of ``s asinh(y / s)``, linear below ``s`` and relative
-    above, so the decay tails that set the MRT weigh as much as the peaks; where a trial's
-    return threshold ``delta`` is larger, ``delta``. ``None``: the plain squared error).
+    ``tail_scale`` (a scale ``s``, 3e-4 by default, of the objective's tail deviance
+    (:class:`Objective`): squared error below ``s``, relative above, so the decay tails that
+    set the MRT weigh as much as the peaks; where a trial's return threshold ``delta`` is
+    larger, ``delta``. ``None``: the squared error).
 
     Learned: ``rates_`` (named rates, 1/s), ``x_`` (the search vector), ``layout_``, ``fit_``
     (the final objective, the plain MSE of the fit on its trials, evaluations, generations,

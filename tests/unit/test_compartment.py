@@ -27,7 +27,6 @@ from aerosafe_daq.models.compartment import (
     jet_matrix,
     laplacian,
     rates_to_dict,
-    tail_weights,
 )
 from tests.model_fixtures import GRID, RATES
 
@@ -244,20 +243,27 @@ def test_the_objective_does_not_depend_on_the_normalization():
     x_small = x.copy()
     x_small[problem.layout.names.index("source_mass")] -= 3.0  # log10
     assert small_objective(x_small) == pytest.approx(objective(x), rel=1e-9)
-    assert 0.01 < objective(x) < 10  # of order one, whatever the scale of y
+    assert objective.of(np.zeros_like(trials.y)) == pytest.approx(1.0)  # whatever the scale
+    assert 0 < objective(x) < 1
 
 
-def test_tail_weights_come_from_the_neighbours_and_never_undercut_delta():
-    y = np.array([[[0.0, 0.3, 0.1, 0.02, np.nan, 0.01]]])
-    delta = np.array([[0.01]])
-    w = tail_weights(y, delta, 0.001)
-    level = np.array([0.3, 0.05, 0.16, 0.1, 0.015, 0.0])  # mean of the valid neighbours
-    np.testing.assert_allclose(w[0, 0], 1 / (1 + (level / 0.01) ** 2))
-    bumped = y.copy()
-    bumped[0, 0, 2] = 5.0  # a sample's own value does not set its weight
-    assert tail_weights(bumped, delta, 0.001)[0, 0, 2] == w[0, 0, 2]
-    np.testing.assert_allclose(tail_weights(y, delta, 0.1)[0, 0], 1 / (1 + (level / 0.1) ** 2))
-    np.testing.assert_array_equal(tail_weights(y, delta, None), np.ones_like(y))
+def test_the_tail_deviance_is_squared_below_s_relative_above_and_least_at_the_sample():
+    y = np.array([0.0, 1e-5, 0.02, 0.2, 2.0, -0.05])[None, None, :]
+    frame = conditions([{"cough_row": 1, "cough_col": 1}])
+    trials = Trials(T_S[:6], y, np.array([[0.01]]), np.zeros((1, 1)), frame, GRID,
+                    Normalization())
+    _, objective = CompartmentModel(tail_scale=1e-3).objective(trials)  # s = delta = 0.01
+    dev = objective.deviance
+    np.testing.assert_allclose(dev(y)[..., :5], 0.0, atol=1e-15)
+    assert (dev(y * 1.1 + 1e-6)[..., :5] > 0).all()
+    # well below s: the squared error over 2 s^2
+    assert dev(y + 1e-5)[0, 0, 1] == pytest.approx(1e-10 / (2 * 0.01 ** 2), rel=0.01)
+    # well above s: the same for the same ratio, whatever the level
+    assert dev(2 * y)[0, 0, 3] == pytest.approx(dev(2 * y)[0, 0, 4], rel=0.1)
+    # a sample below -s (noise): finite, least at a curve of zeros
+    assert 0.0 == dev(np.zeros_like(y))[0, 0, 5] < dev(np.full_like(y, 0.01))[0, 0, 5] < np.inf
+    plain = CompartmentModel(tail_scale=None).objective(trials)[1]
+    np.testing.assert_allclose(plain.deviance(y + 0.1), 0.01)
 
 
 def test_the_plain_mse_fit_recovers_known_rates_from_noisy_synthetic_trials():
