@@ -92,7 +92,7 @@ def test_evaluate_adaptation_gives_zero_and_two_shot_rows(data, tmp_path):
 
 @pytest.mark.parametrize(("args", "message"), [
     (["train", "--data", "{data}", "--model", "xgb", "--out", "{tmp}/r"],
-     "error: unknown model 'xgb'; choose one of compartment, svr, dtr, gbr, lstm"),
+     "error: unknown model 'xgb'; choose one of mean, condition-mean, compartment, svr, dtr"),
     (["evaluate", "models", "--data", "{data}", "--models", "dtr,nope"],
      "error: unknown model 'nope'"),
     (["train", "--data", "{tmp}/missing", "--model", "dtr", "--out", "{tmp}/r"],
