@@ -5,12 +5,17 @@ paper, ``comp-gc-lstm-res``, trained here (default hyper-parameters, no MAML) on
 (default ``corpus/grid-sweep``, else ``datasets/sample``), and the built-in compartment model
 beside it. The process is pinned to one CPU, torch to one thread, BLAS/OpenMP to one thread.
 
-For each model: the first decision (cold: the first forward pass builds torch's kernels) and
-``--repeats`` (100) decisions of random scenarios (cough cell, orientation, AC state, purifier
-cell), single and three coughs, each timed by ``Decision.latency_s`` (one batched prediction for
-the 8 candidate cells, the MRTs, the choice) and by the wall clock around ``Placer.decide``.
+For each model and each objective of Algorithm 1 (``mrt``, the paper's, and ``exposure``, the
+time-integrated excess): the first decision (cold: the first forward pass builds torch's
+kernels) and ``--repeats`` (100) decisions of random scenarios (cough cell, orientation, AC
+state, purifier cell), single and three coughs, each timed by ``Decision.latency_s`` (one
+batched prediction for the 8 candidate cells, the MRTs and exposures, the choice) and by the
+wall clock around ``Placer.decide``. Both objectives run the same scenarios in the same
+process, alternating decision by decision, so the machine's load falls on both alike; a
+decision by exposure computes the MRTs too (the fan policy runs on them).
 
-Target (issue 8): under 1 s with the best hybrid model. Prints one JSON object.
+Target (issue 8): under 1 s with the best hybrid model, by either objective. Prints one JSON
+object: ``models.<name>.mrt`` and ``models.<name>.exposure`` side by side.
 """
 
 from __future__ import annotations
@@ -34,7 +39,13 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from aerosafe_daq.placement import Placer, builtin_model, draw_scenarios, grid_of  # noqa: E402
+from aerosafe_daq.placement import (  # noqa: E402
+    OBJECTIVES,
+    Placer,
+    builtin_model,
+    draw_scenarios,
+    grid_of,
+)
 from aerosafe_daq.protocol import load_testbed  # noqa: E402
 
 TESTBED = ROOT / "protocols" / "testbeds" / "chamber-3x3.yaml"
@@ -60,9 +71,10 @@ def main() -> None:
     report["hybrid"] = how
     for label, model in ((hybrid.name, hybrid),
                          ("compartment (built-in)", builtin_model.build(grid_of(testbed)))):
-        report["models"][label] = _time(Placer(model, testbed), testbed, args.repeats)
+        report["models"][label] = _time(model, testbed, args.repeats)
     best = report["models"][hybrid.name]
-    report["target_met"] = bool(best["max_s"] < TARGET_S and best["cold_s"] < TARGET_S)
+    report["target_met"] = bool(all(best[o]["max_s"] < TARGET_S and best[o]["cold_s"] < TARGET_S
+                                    for o in OBJECTIVES))
     text = json.dumps(report, indent=1)
     print(text)
     if args.out is not None:
@@ -84,25 +96,38 @@ def _hybrid(run_dir: Path | None, data: list[Path] | None):
                    f"{', '.join(map(str, sources))} in {time.perf_counter() - start:.0f} s")
 
 
-def _time(placer: Placer, testbed, repeats: int) -> dict:
+def _time(model, testbed, repeats: int) -> dict:
+    """Each objective's latencies on the same scenarios, decisions interleaved."""
+    placers = {o: Placer(model, testbed, objective=o) for o in OBJECTIVES}
     scenarios = [s.situation for s in draw_scenarios(testbed, repeats, seed=1)]
     multi = [s.situation for s in draw_scenarios(testbed, repeats, coughs=3, seed=2)]
-    start = time.perf_counter()
-    placer.decide(scenarios[0])
-    cold = time.perf_counter() - start
-    out = {"cold_s": cold}
+    out: dict = {o: {} for o in OBJECTIVES}
+    for objective, placer in placers.items():  # the first one pays torch's kernels
+        start = time.perf_counter()
+        placer.decide(scenarios[0])
+        out[objective]["cold_s"] = time.perf_counter() - start
     for label, batch in (("single", scenarios), ("three_coughs", multi)):
-        wall, inner = [], []
+        wall: dict = {o: [] for o in OBJECTIVES}
+        inner: dict = {o: [] for o in OBJECTIVES}
         for situation in batch:
-            start = time.perf_counter()
-            decision = placer.decide(situation)
-            wall.append(time.perf_counter() - start)
-            inner.append(decision.latency_s)
-        wall_a = np.array(wall)
-        out[label] = {"median_s": float(np.median(wall_a)),
-                      "p95_s": float(np.percentile(wall_a, 95)), "max_s": float(wall_a.max()),
-                      "decision_latency_median_s": float(np.median(inner)), "n": len(wall)}
-    out["max_s"] = max(out["single"]["max_s"], out["three_coughs"]["max_s"])
+            for objective, placer in placers.items():
+                start = time.perf_counter()
+                decision = placer.decide(situation)
+                wall[objective].append(time.perf_counter() - start)
+                inner[objective].append(decision.latency_s)
+        for objective in OBJECTIVES:
+            wall_a = np.array(wall[objective])
+            out[objective][label] = {
+                "mean_s": float(wall_a.mean()), "median_s": float(np.median(wall_a)),
+                "p95_s": float(np.percentile(wall_a, 95)), "max_s": float(wall_a.max()),
+                "decision_latency_median_s": float(np.median(inner[objective])),
+                "n": len(wall_a)}
+    for objective in OBJECTIVES:
+        mine = out[objective]
+        mine["max_s"] = max(mine["single"]["max_s"], mine["three_coughs"]["max_s"])
+    out["exposure_over_mrt_median"] = {
+        label: out["exposure"][label]["median_s"] / out["mrt"][label]["median_s"]
+        for label in ("single", "three_coughs")}
     return out
 
 
