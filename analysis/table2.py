@@ -74,11 +74,42 @@ def main() -> None:
         doc = {"n_trials": len(trials), "folds": args.folds, "config": args.config,
                "seed": args.seed, "evaluate_s": round(time.perf_counter() - start, 1),
                "sessions": sorted(set(trials.conditions["session"])), "results": results}
+    if "repeat_floor" not in doc and all(p.exists() for p in args.data):
+        from aerosafe_daq.models import load_trials
+
+        doc["repeat_floor"] = repeat_floor(load_trials(args.data))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table2.json").write_text(json.dumps(ev.plain(doc), indent=2) + "\n")
     (args.out / "table2.md").write_text(markdown(doc))
     draw(doc["results"], args.out / "table2.png")
     print(f"wrote {args.out / 'table2.md'}, {args.out / 'table2.png'}")
+
+
+def repeat_floor(trials) -> dict:
+    """The MRTE of predicting each repeated trial by the mean curve of its other repeats (the
+    same conditions in every :data:`~aerosafe_daq.models.trivial.LEVELS` key): what the
+    run-to-run spread leaves to a model that knew each condition's mean curve from as many
+    repeats. Empty when the data repeat no condition."""
+    import numpy as np
+
+    from aerosafe_daq.models import make, scores
+    from aerosafe_daq.models.trivial import condition_keys
+
+    groups: dict[tuple, list[int]] = {}
+    for i, key in enumerate(map(tuple, condition_keys(trials.conditions))):
+        groups.setdefault(key, []).append(i)
+    errors = []
+    for members in groups.values():
+        for i in members if len(members) > 1 else ():
+            others = trials.subset([j for j in members if j != i])
+            held = trials.subset([i])
+            pred = make("mean").fit(others).predict(held.conditions, held.t_s)
+            errors.append(scores(held, pred)["mrte_s"])
+    if not errors:
+        return {}
+    sizes = [len(m) for m in groups.values() if len(m) > 1]
+    return {"mrte_s": float(np.mean(errors)), "mrte_s_std": float(np.std(errors)),
+            "trials": len(errors), "conditions": len(sizes), "repeats": max(sizes)}
 
 
 def markdown(doc: dict) -> str:
@@ -125,6 +156,16 @@ def markdown(doc: dict) -> str:
         *targets(results),
         "",
     ]
+    floor = doc.get("repeat_floor") or {}
+    if floor:
+        lines += ["## The run-to-run floor", "",
+                  f"Predicting each of the {floor['trials']} trials of the "
+                  f"{floor['conditions']} conditions the corpus repeats ({floor['repeats']} "
+                  "runs each) by the mean curve of its other repeats scores an MRTE of "
+                  f"{floor['mrte_s']:.1f} ± {floor['mrte_s_std']:.1f} s (sd over those "
+                  "trials): what the run-to-run spread leaves even to a model that knows "
+                  "each condition's mean curve from as many runs. No model's MRTE can be "
+                  "expected far below it.", ""]
     if "evaluate_s" in doc:
         lines += [f"Evaluation time: {doc['evaluate_s']:.0f} s.", ""]
     return "\n".join(lines)
