@@ -3,7 +3,7 @@
 #   make bench   the performance scripts in benchmarks/ (JSON each)
 #   make test    set up .venv with the test tools and run the fast test suite (what CI runs)
 #   make test-all  also the slow end-to-end checks
-#   make corpus  regenerate the models' training corpus on the sim (corpus/, about 15 min on
+#   make corpus  regenerate the models' training corpus on the sim (corpus/, about 40 min on
 #                2 cores; skips sessions already complete) and its sample in datasets/sample/
 
 PYTHON ?= python3
