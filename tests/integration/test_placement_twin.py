@@ -1,0 +1,36 @@
+"""Algorithm 1 against the baselines, closed-loop on the twin at the truth's resolution."""
+
+from __future__ import annotations
+
+import pytest
+
+from aerosafe_daq.placement import (
+    Placer,
+    SimSettings,
+    builtin_model,
+    draw_scenarios,
+    evaluate,
+    grid_of,
+)
+from aerosafe_daq.protocol import load_testbed
+from tests.conftest import PROTOCOLS
+
+
+@pytest.mark.slow
+def test_optimal_by_exposure_beats_both_baselines_on_the_twin_with_respiratory_nuclei():
+    """The built-in model places by exposure on 8 single-cough scenarios (seed 0, as
+    analysis/placement_figure.py draws them); each choice is run in the 0.1 m twin with the
+    respiratory aerosol. Measured at 16fd45a: optimal 5 % below each baseline's mean exposure,
+    at or below both in 7 of 8, 1.2 % above the oracle; the bounds below leave room for the
+    twin's physics to move."""
+    bed = load_testbed(PROTOCOLS / "testbeds" / "chamber-3x3.yaml").model_copy(
+        update={"aerosol": "respiratory"})
+    placer = Placer(builtin_model.build(grid_of(bed)), bed, objective="exposure")
+    result = evaluate(placer, draw_scenarios(bed, 8, seed=0), SimSettings(), jobs=2)
+    summary = result.summary()
+    exposure = {name: s["exposure"] for name, s in summary["strategies"].items()}
+    assert exposure["optimal"] < 0.98 * exposure["fixed-corner"]
+    assert exposure["optimal"] < 0.98 * exposure["random-neighbour"]
+    assert summary["optimal_at_or_below"]["both"] >= 0.5
+    assert summary["optimal_vs_oracle"]["ratio_of_means"] <= 1.10
+    assert all(s["exposure"] >= exposure["oracle"] for s in summary["strategies"].values())
