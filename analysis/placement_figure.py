@@ -18,7 +18,8 @@ panels, MRT above exposure, Algorithm 1 by MRT and by exposure),
 ``placement-{single,multi}.{json,md}`` (by MRT), ``placement-{single,multi}-exposure.{json,md}``
 and ``placement.md`` (every table and how the issue's targets came out). About 8 sim trials
 per scenario, some 1.5 s each on one core at the default 0.1 m resolution: 10 to 15 min on 2
-cores (``--jobs 2``) for the defaults.
+cores (``--jobs 2``) for the defaults, 30 min when they are shared with other heavy work; the
+exposure evaluations reuse the MRT ones' runs. ``--record 3600`` takes four times as long.
 """
 
 from __future__ import annotations
