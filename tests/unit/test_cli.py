@@ -79,7 +79,8 @@ def test_plan_json_has_the_documented_shape():
     assert first["cough_cell"] == [1, 1] and first["orientation"] == "N"
     assert first["baseline_s"] == 30.0 and first["record_s"] == 360.0
     assert data["trials"][2]["purifier"] == {"power": True, "cell": [0, 1], "policy": False,
-                                             "fan": 3, "cadr_m3_per_s": 167 / 3600}
+                                             "fan": 3, "cadr_m3_per_s": 167 / 3600,
+                                             "objective": None}
     assert data["duration_s"] == sum(t["estimate_max_s"] for t in data["trials"])
 
 
