@@ -21,7 +21,8 @@ score. Choosers:
   be; where it falls short of a target, the target asks for more than the physics' own
   numerical error allows.
 
-Writes ``<results>/placement-ceiling.{json,md}``. The twin rows take about 1 min per resolution
+Writes ``<results>/placement-ceiling.{json,md}`` (``--append``: keeping the rows of an
+earlier run that this one does not redo). The twin rows take about 1 min per resolution
 and panel on one core (0.06 to 1.5 s per run).
 """
 
@@ -116,6 +117,9 @@ def main() -> None:
     parser.add_argument("--exposure-tolerance", type=float, default=0.05)
     parser.add_argument("--results", type=Path, default=RESULTS,
                         help="the folder placement_figure.py wrote (--out)")
+    parser.add_argument("--append", action="store_true",
+                        help="keep the rows of placement-ceiling.json this run does not redo "
+                        "(e.g. the twin rows, with --twin and no sizes)")
     args = parser.parse_args()
     rows = []
     aerosol = None
@@ -153,7 +157,16 @@ def main() -> None:
                 rows.append({"panel": panel, "chooser": f"twin at {resolution:g} m by {objective}",
                              **score(scenarios, chosen[objective]), "seconds": seconds})
                 print(json.dumps(rows[-1]), flush=True)
-    (args.results / "placement-ceiling.json").write_text(json.dumps(rows, indent=1) + "\n")
+    saved_path = args.results / "placement-ceiling.json"
+    if args.append and saved_path.exists():
+        redone = {(r["panel"], r["chooser"]) for r in rows}
+        kept = [r for r in json.loads(saved_path.read_text())
+                if (r["panel"], r["chooser"]) not in redone]
+        order = {panel: i for i, panel in enumerate(PANELS)}
+        kind = {"saved": 0, "model": 1, "twin": 2}
+        rows = sorted(kept + rows, key=lambda r: (order[r["panel"]],
+                                                  kind[r["chooser"].split()[0]]))
+    saved_path.write_text(json.dumps(rows, indent=1) + "\n")
     lines = ["| panel | chooser | by MRT: optimal <= both | MRT / best | by exposure: optimal "
              "<= both | exposure / best |", "|---|---|---:|---:|---:|---:|"]
     lines += [f"| {r['panel']} | {r['chooser']} | {100 * r['mrt']['at_or_below_both']:.1f} % | "
