@@ -134,6 +134,16 @@ def profile_roles(profile: Any, sensor_ids: list[str] | None = None) -> list[tup
     return roles
 
 
+def _twin_setting(entries: list, key: str) -> Any:
+    """The one value of a twin setting (``calibration``, ``variability``) the profile's sim
+    entries give, None when none does; DeviceError when they give different ones."""
+    given = {repr(v): v for e in entries if (v := getattr(e, key, None)) not in (None, "")}
+    if len(given) > 1:
+        raise DeviceError(f"the profile's sim entries name {len(given)} {key} settings "
+                          f"({', '.join(sorted(given))}); one twin takes one")
+    return next(iter(given.values()), None)
+
+
 def context_for(profile: Any, testbed: Any, seed: int = 0, *,
                 real_time: bool | None = None) -> DeviceContext:
     """The context a profile's devices run in: virtual time when every device is simulated,
@@ -155,19 +165,9 @@ def context_for(profile: Any, testbed: Any, seed: int = 0, *,
 
         if testbed is None:
             raise DeviceError("sim devices need a testbed to simulate (none was given)")
-        calibrations = sorted({e.calibration for e in entries
-                               if getattr(e, "calibration", None)})
-        if len(calibrations) > 1:
-            raise DeviceError(f"the profile's sim entries name {len(calibrations)} "
-                              f"calibrations ({', '.join(calibrations)}); one twin takes one")
-        spreads = {repr(e.variability): e.variability for e in entries
-                   if getattr(e, "variability", None) is not None}
-        if len(spreads) > 1:
-            raise DeviceError(f"the profile's sim entries name {len(spreads)} variabilities "
-                              f"({', '.join(sorted(spreads))}); one twin takes one")
         world = World.for_testbed(testbed, clock=clock, seed=seed,
-                                  calibration=calibrations[0] if calibrations else None,
-                                  variability=next(iter(spreads.values()), None))
+                                  calibration=_twin_setting(entries, "calibration"),
+                                  variability=_twin_setting(entries, "variability"))
     context = DeviceContext(clock=clock, world=world)
     context.broker = getattr(profile, "broker", None)
     return context

@@ -67,7 +67,11 @@ class _CurveTable(Estimator):
 
     def predict(self, conditions: pd.DataFrame, t_s: np.ndarray | None = None) -> np.ndarray:
         self._check_fitted()
-        out = np.stack([_mean_curve(self.curves_[rows]) for rows in self._pools(conditions)])
+        means: dict[bytes, np.ndarray] = {}  # trials sharing a pool share its mean
+        for rows in self._pools(conditions):
+            if rows.tobytes() not in means:
+                means[rows.tobytes()] = _mean_curve(self.curves_[rows])
+        out = np.stack([means[rows.tobytes()] for rows in self._pools(conditions)])
         t_s = self._time_base(t_s)
         if t_s.shape == self.t_s_.shape and np.allclose(t_s, self.t_s_):
             return out

@@ -186,6 +186,8 @@ def variability_from(value: str | dict | Variability | None) -> Variability:
             raise CalibrationError(str(exc)) from None
     raise CalibrationError(f"expected a preset name or a mapping, not "
                            f"{type(value).__name__}")
+
+
 AC_FILTER_PRIOR = 0.1
 
 

@@ -251,9 +251,9 @@ class World:
         the transport matrix, so a calibration that tries another efficiency does not
         rebuild it."""
         self._ac_take = None
-        removal = self.params.ac_fresh_air_fraction + (1 - self.params.ac_fresh_air_fraction
-                                                       ) * min(1.0, self.ac_filter_efficiency
-                                                               * self._spread["removal"])
+        fresh = self.params.ac_fresh_air_fraction
+        filtered = min(1.0, self.ac_filter_efficiency * self._spread["removal"])
+        removal = fresh + (1 - fresh) * filtered
         if not (self.ac.power and removal > 0):
             return
         vent = ac_vent(self.testbed, self.ac.fan, self.ac.location)
