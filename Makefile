@@ -25,7 +25,7 @@ $(VENV)/.stamp-demo: pyproject.toml | $(BIN)/python
 	touch $@
 
 $(VENV)/.stamp-dev: pyproject.toml | $(BIN)/python
-	$(PIP) install --quiet -e '.[dev,plot,hw,ml,viz,audio,dask]'
+	$(PIP) install --quiet -e '.[dev,plot,hw,ml,cough,viz,audio,dask]'
 	touch $@
 
 demo: $(VENV)/.stamp-demo

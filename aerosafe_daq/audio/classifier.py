@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ import soundfile as sf
 
 from .. import __version__
 from ..models.base import ModelError, _need_ml
+from .events import DEFAULT_HOP_S, Detection, find_events
 from .frontend import SAMPLE_RATE_HZ, FrontEnd, to_mono_16k
 from .synth import Clip
 
@@ -37,19 +37,6 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "tiny": {"epochs": 2, "batch_size": 16, "lr": 3e-3},
 }
 Progress = Callable[[int, int, str], None]
-
-
-@dataclass(frozen=True)
-class Detection:
-    """A window the classifier called a cough: its start ``t_s`` and the cough probability."""
-
-    t_s: float
-    confidence: float
-    cell: tuple[int, int] | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"t_s": round(self.t_s, 3), "confidence": round(self.confidence, 4),
-                "cell": list(self.cell) if self.cell is not None else None}
 
 
 def build_net(width: Sequence[int] = (16, 32, 64, 128), hidden: int = 128) -> Any:
@@ -146,19 +133,22 @@ class CoughDetector:
     """Cough / not-cough classifier on 0.96 s windows; ``threshold`` is the cough probability
     above which :meth:`detect` reports a window."""
 
+    kind = "cnn"
+
     def __init__(self, *, epochs: int = 30, batch_size: int = 32, lr: float = 3e-3,
                  seed: int = 0, threshold: float = 0.5, snrs_db: Sequence[float] = (0, 5, 10, 20),
-                 gain_db: float = 10.0, shift_s: float = 0.1,
+                 gain_db: float = 10.0, shift_s: float = 0.1, hop_s: float = DEFAULT_HOP_S,
                  frontend: FrontEnd | None = None):
         self.epochs, self.batch_size, self.lr, self.seed = epochs, batch_size, lr, seed
         self.threshold = threshold
         self.snrs_db, self.gain_db, self.shift_s = tuple(snrs_db), gain_db, shift_s
+        self.hop_s = hop_s
         self.frontend = frontend or FrontEnd()
 
     def get_params(self) -> dict[str, Any]:
         return {"epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr,
                 "seed": self.seed, "threshold": self.threshold, "snrs_db": list(self.snrs_db),
-                "gain_db": self.gain_db, "shift_s": self.shift_s}
+                "gain_db": self.gain_db, "shift_s": self.shift_s, "hop_s": self.hop_s}
 
     # ---- learning ---------------------------------------------------------------------
     def fit(self, clips: Sequence[Clip], *, negatives: Sequence[np.ndarray] = (),
@@ -249,27 +239,27 @@ class CoughDetector:
         feats = np.stack([self.frontend.patches(self._window(w, None))[0] for w in windows])
         return self.predict_patches(feats)
 
+    def scores(self, audio: np.ndarray, sample_rate_hz: int = SAMPLE_RATE_HZ
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """``(starts_s, probabilities)`` of every window of a recording, a window every
+        ``hop_s`` (0.24 s), the tail zero-padded."""
+        x = to_mono_16k(audio, sample_rate_hz, self.frontend.sample_rate_hz)
+        patches, starts = self.frontend.hop_patches(x, self.hop_s)
+        return starts, self.predict_patches(patches)
+
     def predict_proba(self, audio: np.ndarray, sample_rate_hz: int = SAMPLE_RATE_HZ
                       ) -> np.ndarray:
-        """Cough probability of every 0.96 s window of a recording (hop 0.96 s)."""
-        return self.predict_patches(self.frontend.patches(audio, sample_rate_hz))
+        """Cough probability of every window of a recording (hop ``hop_s``)."""
+        return self.scores(audio, sample_rate_hz)[1]
 
     def detect(self, audio: np.ndarray, sample_rate_hz: int = SAMPLE_RATE_HZ
                ) -> list[Detection]:
-        """The windows above the threshold; a run of consecutive windows is one cough
-        event, reported at its first window with the run's highest probability."""
-        prob = self.predict_proba(audio, sample_rate_hz)
-        out: list[Detection] = []
-        previous = False
-        for i, p in enumerate(prob):
-            hit = p >= self.threshold
-            if hit and previous:
-                last = out[-1]
-                out[-1] = Detection(last.t_s, max(last.confidence, float(p)))
-            elif hit:
-                out.append(Detection(i * self.frontend.patch_hop_s, float(p)))
-            previous = hit
-        return out
+        """One :class:`~.events.Detection` per cough, with its onset and offset
+        (:func:`~.events.find_events`)."""
+        x = to_mono_16k(audio, sample_rate_hz, self.frontend.sample_rate_hz)
+        starts, p = self.scores(x)
+        return find_events(p, starts, self.frontend.patch_s, x, self.frontend.sample_rate_hz,
+                           self.threshold)
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "net_"):
@@ -367,12 +357,14 @@ def evaluate_conditions(model: CoughDetector, clips: Sequence[Clip], *, seed: in
     return out
 
 
-def false_alarms_per_hour(model: CoughDetector, recordings: Sequence[tuple[np.ndarray, int]]
-                          ) -> float | None:
-    """Cough events detected per hour of ``(audio, rate)`` recordings that hold no cough."""
-    events, seconds = 0, 0.0
-    for audio, rate in recordings:
-        x = to_mono_16k(audio, rate, model.frontend.sample_rate_hz)
-        events += len(model.detect(x))
-        seconds += len(x) / model.frontend.sample_rate_hz
-    return events / (seconds / 3600) if seconds else None
+def false_alarms_by_source(model: Any, recordings: Sequence[Any]) -> dict[str, dict]:
+    """Cough events per hour of real non-cough recordings (each with ``name`` and 16 kHz
+    ``audio``), by source: ``{name: {"events", "hours", "per_h"}}``."""
+    out: dict[str, dict] = {}
+    for r in recordings:
+        row = out.setdefault(r.name, {"events": 0, "hours": 0.0})
+        row["events"] += len(model.detect(r.audio))
+        row["hours"] += len(r.audio) / model.frontend.sample_rate_hz / 3600
+    for row in out.values():
+        row["per_h"] = row["events"] / row["hours"] if row["hours"] else None
+    return out

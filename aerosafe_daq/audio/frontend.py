@@ -88,6 +88,18 @@ class FrontEnd:
         ``i * patch_hop_s``. Audio shorter than one patch gives zero patches."""
         return self.frames_to_patches(self.log_mel(audio, sample_rate_hz))
 
+    def hop_patches(self, audio: np.ndarray, hop_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(patches, starts_s)``: a patch starting every ``hop_s`` (rounded to whole
+        frames) while one still starts inside the 16 kHz mono ``audio``; the end is
+        zero-padded, so the tail is scored and a short recording gives one patch."""
+        hop_frames = max(1, int(round(hop_s * self.sample_rate_hz / self.hop_samples)))
+        hop = hop_frames * self.hop_samples
+        count = max(1, -(-len(audio) // hop))
+        padded = np.pad(np.asarray(audio, np.float64), (0, self.patch_samples))
+        log_mel = self.log_mel(padded[:(count - 1) * hop + self.patch_samples])
+        idx = (np.arange(count)[:, None] * hop_frames + np.arange(self.patch_frames)[None, :])
+        return log_mel[idx], np.arange(count) * hop / self.sample_rate_hz
+
     def frames_to_patches(self, log_mel: np.ndarray) -> np.ndarray:
         n = len(log_mel)
         if n < self.patch_frames:

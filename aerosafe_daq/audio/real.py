@@ -25,6 +25,7 @@ downloaders at local files instead of the network (tests, offline machines):
 from __future__ import annotations
 
 import fnmatch
+import hashlib
 import json
 import os
 import re
@@ -208,6 +209,40 @@ def fetch(name: str, cache: Path | None = None, progress: Progress | None = None
         os.replace(out, folder)
     say(f"{name}: {len(rows)} files, {sum(r['seconds'] for r in rows):.1f} s in {folder}")
     return [folder / row["file"] for row in rows]
+
+
+SPLITS = ("train", "validation", "test")
+
+
+def split(name: str, cache: Path | None = None, progress: Progress | None = None
+          ) -> dict[str, list[np.ndarray]]:
+    """Source ``name`` cut three ways, for training, choosing the threshold and reporting:
+    ``{"train": [...], "validation": [...], "test": [...]}`` of 16 kHz mono arrays.
+
+    A source of six files or more is split by file, by a hash of the file's name (about half,
+    a quarter, a quarter; the same on every machine); a smaller one is joined end to end and
+    cut in time at 50 % and 75 %. Real coughs (``label: cough``) are never trained on: all of
+    a cough source is ``test``."""
+    paths = fetch(name, cache, progress)
+    audio = [sf.read(p, dtype="float32")[0].astype(np.float64) for p in paths]
+    out: dict[str, list[np.ndarray]] = {k: [] for k in SPLITS}
+    if _source(name).label == "cough":
+        out["test"] = audio
+    elif len(paths) >= 6:
+        for p, a in zip(paths, audio, strict=True):
+            h = int(hashlib.sha256(p.name.encode()).hexdigest(), 16) % 4
+            out[SPLITS[0 if h < 2 else h - 1]].append(a)
+    else:
+        whole = np.concatenate(audio)
+        cut = [0, len(whole) // 2, 3 * len(whole) // 4, len(whole)]
+        for k, lo, hi in zip(SPLITS, cut[:-1], cut[1:], strict=True):
+            out[k].append(whole[lo:hi])
+    return out
+
+
+def names(label: str) -> list[str]:
+    """The sources of ``label`` (``other`` or ``cough``), in catalogue order."""
+    return [s.name for s in SOURCES.values() if s.label == label]
 
 
 def describe(cache: Path | None = None) -> list[dict]:

@@ -6,7 +6,8 @@ alarms on real non-cough audio.
 
 A cough has three phases (Korpas et al.): an *explosive* broadband burst of 20-50 ms with a sharp
 onset, an *intermediate* noisy phase shaped by the vocal tract's formants, and an optional
-*voiced* phase (a glottal pulse train through the same formants); 0.3-0.9 s in all. Each
+*voiced* phase; 0.3-0.55 s each here, one or two per clip, in a small room's reverberation
+(:func:`cough`). Each
 synthetic *source* (a cougher, a speaker, a room's noise) fixes its formants, pitch or spectrum,
 so a split by source keeps every recording of one source on one side.
 
@@ -31,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import soundfile as sf
-from scipy.signal import butter, lfilter, sosfilt
+from scipy.signal import butter, fftconvolve, lfilter, sosfilt
 
 from .frontend import SAMPLE_RATE_HZ, to_mono_16k
 
@@ -114,46 +115,72 @@ def _fit(audio: np.ndarray, n: int = int(CLIP_S * SAMPLE_RATE_HZ)) -> np.ndarray
 
 # ---- coughs ---------------------------------------------------------------------------
 def cough(rng: np.random.Generator, formants_hz: np.ndarray, pitch_hz: float,
-          duration_s: float, voiced: bool) -> np.ndarray:
-    """One cough of ``duration_s`` (0.3-0.9 s), peak-normalized to 0.5-0.9."""
+          duration_s: float, voiced: bool, *, decay_s: float = 0.2,
+          bandwidth_hz: float = 100.0, explosive: float = 0.5) -> np.ndarray:
+    """One cough of ``duration_s`` (0.3-0.55 s), peak-normalized to 1.
+
+    Turbulent noise (band 100-5,000 Hz) through three parallel vocal-tract resonances with
+    narrow bandwidths (``bandwidth_hz``), under an envelope with a 4 ms attack, an explosive
+    part decaying in 40 ms (weight ``explosive``) and the rest decaying in ``decay_s``; a
+    voiced cough adds a weak glottal buzz at ``pitch_hz`` falling 30 %. Its noise is not
+    modulated by the glottis. YAMNet's pretrained Cough class, which learnt real coughs, is the
+    measure this model was shaped by: it scores a modulated or strongly voiced burst, or one in
+    a long reverberation, near 0.001, these near 0.2 (median; ``docs/audio.md``)."""
     fs = SAMPLE_RATE_HZ
     n = int(duration_s * fs)
     t = np.arange(n) / fs
-    explosive_s = rng.uniform(0.02, 0.05)
-    intermediate_s = rng.uniform(0.1, 0.3) if voiced else duration_s - explosive_s
-    burst = rng.standard_normal(n)
-    burst = _formants(burst, formants_hz * rng.uniform(0.95, 1.05), fs)
-    env = np.where(t < explosive_s, (1 - np.exp(-t / 0.002)),
-                   np.exp(-(t - explosive_s) / (0.3 * intermediate_s + 1e-3)) * 0.6)
-    x = burst * env
-    explosive = _highpass(rng.standard_normal(n), 300.0, fs) * np.exp(-t / (explosive_s / 2))
-    x += 1.5 * explosive
+    noise = sosfilt(butter(2, [100.0, 5000.0], "bandpass", fs=fs, output="sos"),
+                    rng.standard_normal(n))
+    source = noise
     if voiced:
-        start = explosive_s + intermediate_s * rng.uniform(0.3, 0.8)
-        tv = t - start
-        f0 = pitch_hz * (1 + 0.1 * np.sin(2 * np.pi * rng.uniform(2, 6) * t))
-        phase = np.cumsum(f0) / fs
-        pulses = np.sign(np.sin(2 * np.pi * phase)) * (np.mod(phase, 1) < 0.3)
-        venv = np.where(tv > 0, (1 - np.exp(-np.maximum(tv, 0) / 0.02))
-                        * np.exp(-np.maximum(tv, 0) / (0.4 * (duration_s - start) + 1e-3)), 0)
-        x += rng.uniform(0.2, 0.6) * _formants(pulses, formants_hz, fs) * venv
-    fade = np.minimum(1.0, (n - np.arange(n)) / (0.01 * fs))
-    x *= fade
-    return x / (np.abs(x).max() + 1e-12) * rng.uniform(0.5, 0.9)
+        f0 = pitch_hz * (1 - 0.3 * t / duration_s)
+        glottis = np.maximum(0.0, np.sin(2 * np.pi * np.cumsum(f0) / fs)) ** 3
+        source = noise + rng.uniform(1.0, 3.0) * np.diff(glottis, prepend=0.0)
+    tract = sum(g * lfilter(*_resonator(f, bandwidth_hz, fs), source)
+                for f, g in zip(formants_hz * rng.uniform(0.95, 1.05, 3), (1.0, 0.7, 0.4),
+                                strict=True))
+    tract /= tract.std() + 1e-12
+    env = (1 - np.exp(-t / 0.004)) * (explosive * np.exp(-t / 0.04) + 0.5 * np.exp(-t / decay_s))
+    x = tract * env * np.minimum(1.0, (n - np.arange(n)) / (0.03 * fs))
+    return x / (np.abs(x).max() + 1e-12)
+
+
+def _reverb(rng: np.random.Generator, x: np.ndarray, rt60_s: float) -> np.ndarray:
+    """``x`` in a room: the direct sound plus an exponentially decaying noise tail."""
+    n = int(rt60_s * SAMPLE_RATE_HZ)
+    t = np.arange(n) / SAMPLE_RATE_HZ
+    ir = 0.15 * rng.standard_normal(n) * np.exp(-6.9 * t / rt60_s)
+    ir[0] = 1.0
+    return fftconvolve(x, ir)[:len(x)]
 
 
 def _cough_source(rng: np.random.Generator, count: int) -> list[np.ndarray]:
-    formants = np.array([rng.uniform(400, 900), rng.uniform(1100, 2000), rng.uniform(2300, 3300)])
-    pitch = rng.uniform(90, 320)
-    voiced_p = rng.uniform(0.3, 0.9)
+    """One cougher: formants, pitch, decay, resonance bandwidth and room fixed; each clip one
+    cough or a bout of two at 0.5-0.9 of full scale, in the room's quiet tone."""
+    formants = np.array([rng.uniform(450, 750), rng.uniform(1000, 1600), rng.uniform(2200, 2900)])
+    pitch = rng.uniform(90, 200)
+    voiced_p = rng.uniform(0.0, 0.3)
+    decay, bandwidth = rng.uniform(0.12, 0.3), rng.uniform(60, 150)
+    rt60 = rng.uniform(0.15, 0.35)
+    n = int(CLIP_S * SAMPLE_RATE_HZ)
     out = []
     for _ in range(count):
-        c = cough(rng, formants, pitch, rng.uniform(0.3, 0.9), bool(rng.random() < voiced_p))
-        clip = np.zeros(int(CLIP_S * SAMPLE_RATE_HZ))
-        start = int(rng.uniform(0.0, CLIP_S - len(c) / SAMPLE_RATE_HZ) * SAMPLE_RATE_HZ)
-        clip[start:start + len(c)] = c
-        if rng.random() < 0.5:  # a quiet room behind it
-            clip += _colored_noise(rng, len(clip), rng.uniform(0, 2)) * rng.uniform(0.002, 0.02)
+        clip = np.zeros(n)
+        at = rng.uniform(0.02, 0.25)
+        for k in range(1 if rng.random() < 0.8 else 2):
+            c = cough(rng, formants, pitch, rng.uniform(0.3, 0.55),
+                      bool(rng.random() < voiced_p), decay_s=decay, bandwidth_hz=bandwidth,
+                      explosive=rng.uniform(0.3, 0.8)) * 0.8 ** k
+            lo = int(at * SAMPLE_RATE_HZ)
+            m = min(len(c), n - lo)
+            clip[lo:lo + m] += c[:m]
+            at += len(c) / SAMPLE_RATE_HZ + rng.uniform(0.05, 0.15)
+            if at > 0.7:
+                break
+        clip = _reverb(rng, clip, rt60)
+        clip *= rng.uniform(0.5, 0.9) / (np.abs(clip).max() + 1e-12)
+        # a room's tone behind it (a recorded cough always has one): pink to brown, quiet
+        clip += _colored_noise(rng, n, rng.uniform(1, 2)) * rng.uniform(0.002, 0.01)
         out.append(clip)
     return out
 

@@ -221,9 +221,9 @@ def _cough_model(model_dir: str | None, profile):
     if profile.microphone is None:
         raise ArgumentError("--cough-model needs a microphone in the device profile (e.g. "
                             "devices/sim-audio.yaml)")
-    from ..audio.classifier import CoughDetector
+    from ..audio.pretrained import load_detector
 
-    return CoughDetector.load(Path(model_dir))
+    return load_detector(Path(model_dir))
 
 
 def _cough_detector(model, opened: dict, testbed, recorder, clock):

@@ -1,6 +1,7 @@
-"""The live cough detector: windows at the VGGish hop, a worker thread, localized coughs, and
-the engine's sim session with ``aerosafe run --cough-model`` (the model is a stub with the
-classifier's interface: loud patch = cough, so no training is needed)."""
+"""The live cough detector: overlapping windows (a hop of 0.24 s), a worker thread, one event
+per cough stamped at its onset, localized coughs, and the engine's sim session with
+``aerosafe run --cough-model`` (the model is a stub with the classifier's interface: loud
+patch = cough, so no training is needed)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from aerosafe_daq.audio.classifier import CoughDetector
+from aerosafe_daq.audio import pretrained
 from aerosafe_daq.audio.frontend import FrontEnd
 from aerosafe_daq.audio.live import LiveDetector
 from aerosafe_daq.cli import app
@@ -74,28 +75,32 @@ class Events:
 def test_one_cough_is_one_event_with_its_cell(testbed, threaded):
     recorder = Events()
     det = LiveDetector(LoudIsCough(), FS, testbed=testbed, recorder=recorder,
-                       threaded=threaded)
+                       threaded=threaded, max_pending=64)  # 5 s fed at once, none dropped
     det.start()
     for block in blocks_of(cough_recording(testbed, (0, 2)), t0_ns=10**9):
         det.feed(block)
     det.stop()
     heard = det.take()
     assert len(heard) == 1 and heard[0].cell == (0, 2)
-    # the window holding the onset at 1 + 2 s: the windows start every 0.96 s from 1 s
-    assert heard[0].t_s == pytest.approx(1 + 1.92) and heard[0].confidence == 1.0
-    assert recorder.rows[0] == ("microphone", "cough_detected",
-                                {"t_s": 2.92, "confidence": 1.0, "cell": [0, 2]}, 2_920_000_000)
-    assert det.model.calls == 5 and det.dropped == 0  # 5 s: windows at 0, 0.96 ... 3.84 s
+    # stamped at the cough's onset: the clock starts at 1 s, the sound at 2 s into the
+    # recording after the render's 0.05 s lead and about 1.4 m of flight (4 ms)
+    assert heard[0].t_s == pytest.approx(1 + 2.05 + 0.004, abs=0.011)
+    assert heard[0].confidence == 1.0 and heard[0].t_s < heard[0].end_s < heard[0].t_s + 1.0
+    source, kind, value, host_ns = recorder.rows[0]
+    assert (source, kind, value["cell"]) == ("microphone", "cough_detected", [0, 2])
+    assert value["t_s"] == round(heard[0].t_s, 3) and host_ns == heard[0].adc_ns
+    # 5 s: a window every 0.24 s while a whole one fits: 0, 0.24 ... 3.84 s
+    assert det.model.calls == 17 and det.dropped == 0
     # at the end, how the detector did, for the recording
     assert recorder.rows[1][:3] == ("microphone", "detector", {
-        "windows_scored": 5, "windows_dropped": 0, "coughs": 1, "errors": []})
+        "windows_scored": 17, "windows_dropped": 0, "coughs": 1, "errors": []})
     assert len(recorder.rows) == 2
 
 
-def test_windows_are_cut_at_the_vggish_hop_across_blocks(testbed):
+def test_windows_overlap_at_the_models_hop_across_blocks(testbed):
     det = LiveDetector(LoudIsCough(), FS, threaded=False)
-    assert (det.window, det.hop) == (15600, 15360)
-    for block in blocks_of(np.zeros((15600 + 15360 - 1, 4), np.int16), block=7):
+    assert (det.window, det.hop) == (15600, 3840)  # 0.975 s, a new one every 0.24 s
+    for block in blocks_of(np.zeros((15600 + 3840 - 1, 4), np.int16), block=7):
         det.feed(block)
     assert det.model.calls == 1
 
@@ -122,7 +127,8 @@ def test_a_slow_model_drops_windows_but_never_blocks_the_callback(testbed):
     det.stop()
     summary = [value for source, kind, value, _ in recorder.rows if kind == "detector"]
     assert summary and summary[0]["windows_dropped"] == det.dropped  # the recording says so
-    assert summary[0]["windows_scored"] + det.dropped == 10  # every window of 10 s accounted
+    # every window of 10 s accounted: (10 - 0.975) / 0.24 + 1 = 38
+    assert summary[0]["windows_scored"] + det.dropped == 38
 
 
 def test_a_window_that_cannot_be_localized_has_no_cell(testbed):
@@ -132,6 +138,7 @@ def test_a_window_that_cannot_be_localized_has_no_cell(testbed):
     loud[4000:9000, 0] = np.random.default_rng(0).normal(0, 5000, 5000)  # 3 silent channels
     for block in blocks_of(loud):
         det.feed(block)
+    det.stop()  # the event is final one window after its onset, or when the stream ends
     assert [c.cell for c in det.take()] == [None]
     assert recorder.rows[0][2]["cell"] is None
 
@@ -162,7 +169,7 @@ def test_run_with_a_cough_model_records_cough_events_and_places_from_them(tmp_pa
         loaded.append(Path(run_dir))
         return LoudIsCough()
 
-    monkeypatch.setattr(CoughDetector, "load", staticmethod(load))
+    monkeypatch.setattr(pretrained, "load_detector", load)
     out = tmp_path / "session"
     result = CliRunner().invoke(app, ["run", str(protocol), "--out", str(out),
                                       "--cough-model", str(tmp_path / "model")])

@@ -41,7 +41,7 @@ def test_synth_writes_labelled_one_second_clips_of_four_kinds(clips):
 def test_a_cough_lasts_what_was_asked_and_starts_explosively():
     rng = np.random.default_rng(1)
     x = cough(rng, np.array([600.0, 1500.0, 2800.0]), 150.0, 0.5, voiced=True)
-    assert len(x) == 8000 and 0.5 <= np.abs(x).max() <= 0.9
+    assert len(x) == 8000 and np.abs(x).max() == pytest.approx(1.0)
     assert np.abs(x[:800]).max() > 2 * np.abs(x[-1600:]).max()
 
 
@@ -83,13 +83,20 @@ def test_training_is_seeded_and_a_saved_model_predicts_the_same(trained, clips, 
     assert np.allclose(again.predict_proba(audio), trained.predict_proba(audio), atol=1e-5)
 
 
-def test_detect_reports_window_starts_and_merges_consecutive_windows(trained):
-    trained.threshold = 0.0  # every window a cough: one merged event at 0 s
-    found = trained.detect(np.zeros(16000 * 5))
-    trained.threshold = 0.5
-    assert len(found) == 1 and found[0].t_s == 0.0
-    assert found[0].to_dict() == {"t_s": 0.0, "confidence": found[0].to_dict()["confidence"],
-                                  "cell": None}
+def test_the_cnn_detects_events_at_onsets_and_never_in_silence(trained):
+    trained.threshold = 0.0  # every window a cough
+    try:
+        assert trained.detect(np.zeros(16000 * 5)) == []  # nothing starts: no event
+        rng = np.random.default_rng(0)
+        x = rng.normal(0, 1e-3, 16000 * 5)
+        for at in (1.0, 1.5, 3.2):  # a burst of two and one more
+            lo = int(at * 16000)
+            x[lo:lo + 3000] += rng.normal(0, 0.3, 3000) * np.exp(-np.arange(3000) / 800)
+        found = trained.detect(x)
+    finally:
+        trained.threshold = 0.5
+    assert [round(d.t_s, 2) for d in found] == [1.0, 1.5, 3.2]
+    assert set(found[0].to_dict()) == {"t_s", "end_s", "confidence", "cell"}
 
 
 def test_table_one_has_every_condition(trained, clips):
@@ -201,17 +208,16 @@ def test_an_unknown_folder_names_the_layouts(tmp_path):
         datasets.read_dataset(tmp_path)
 
 
-# ---- real non-cough audio --------------------------------------------------------------
-@pytest.fixture(scope="module")
-def real():
-    try:
-        return datasets.real_noncough_recordings()
-    except datasets.DatasetError as exc:
-        pytest.skip(str(exc))
+# ---- false alarms by source -------------------------------------------------------------
+def test_false_alarms_are_counted_per_source_and_hour(trained):
+    from aerosafe_daq.audio.pretrained import Recording
 
-
-def test_false_alarms_per_hour_on_the_real_recordings(trained, real):
-    recordings = [sf.read(p) for p in real.values()]
-    assert [r for _, r in recordings] == [16000, 48000]
-    rate = classifier.false_alarms_per_hour(trained, recordings)
-    assert rate is not None and 0 <= rate <= 3600 / 0.96
+    rng = np.random.default_rng(0)
+    recordings = [Recording("quiet", np.zeros(10 * 16000)),
+                  Recording("quiet", rng.normal(0, 1e-3, 5 * 16000)),
+                  Recording("noise", rng.normal(0, 0.1, 20 * 16000))]
+    out = classifier.false_alarms_by_source(trained, recordings)
+    assert out["quiet"] == {"events": 0, "hours": pytest.approx(15 / 3600), "per_h": 0.0}
+    n = out["noise"]
+    assert n["hours"] == pytest.approx(20 / 3600) and n["per_h"] == n["events"] / n["hours"]
+    assert n["events"] == 0  # steady noise has no onset, whatever the CNN says

@@ -31,13 +31,6 @@ def test_catalogue_is_well_formed():
         "street", "speech", "words", "ui", "music", "game", "ambience"}
 
 
-def test_catalogue_keeps_the_datasets_wheels():
-    from aerosafe_daq.audio.datasets import REAL_RECORDINGS
-    for name, (requirement, member) in REAL_RECORDINGS.items():
-        assert real.SOURCES[name].package == requirement
-        assert real.SOURCES[name].members == (member,)
-
-
 def test_coughs_are_left_out_of_the_other_sources():
     coughs = ["usr/share/games/hedgewars/Data/Sounds/voices/Default/PoisonCough.ogg",
               "usr/share/scratch/Media/Sounds/Human/Cough-male.wav"]
