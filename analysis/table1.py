@@ -1,13 +1,16 @@
-"""Our Table I (cough detection per condition), beside the paper's, from aerosafe cough evaluate.
+"""Our Table I (cough detection), both models beside the paper's, from aerosafe cough evaluate.
 
-    .venv/bin/python analysis/table1.py --model RUN_DIR --data CLIPS   # evaluate now
-    .venv/bin/python analysis/table1.py --from FILE    # the JSON of aerosafe cough evaluate --json
+    .venv/bin/python analysis/table1.py --model yamnet=RUN --model cnn=RUN --data CLIPS
+    .venv/bin/python analysis/table1.py --from yamnet=FILE --from cnn=FILE  # saved --json
 
-Writes ``analysis/results/table1.md`` (recall, precision, F1 per condition, ours and the
-paper's, and the false alarms per hour) and ``analysis/results/table1.png`` (F1 per condition),
-plus ``table1.json``. :data:`PAPER` holds the paper's Table I (its VGGish model's recall,
-precision and F1 per testing sound type, as fractions); its FluSense-dataset row has no
-counterpart here.
+Writes ``analysis/results/table1.md``, ``table1.json`` and ``table1.png``:
+
+- recall, precision and F1 per synthetic condition (clean, speech, noise, all) on held-out
+  clips, for each model, beside the paper's (its VGGish on recorded coughs);
+- false alarms per hour on the *test* split of every real non-cough source
+  (``docs/real-audio.md``), for each model, at the threshold it chose on its validation split;
+- how many real recorded coughs each model found (a handful: a smoke test, not a recall);
+- the issue's targets, each said met or not.
 """
 
 from __future__ import annotations
@@ -21,13 +24,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "analysis" / "results"
 CONDITIONS = ("clean", "speech", "noise", "all")
-PAPER: dict[str, dict[str, float | None]] = {  # the paper's Table I: recall, precision, F1
+PAPER: dict[str, dict[str, float]] = {  # the paper's Table I: recall, precision, F1
     "clean": {"recall": 0.915, "precision": 0.915, "f1": 0.915},  # no background noise
     "speech": {"recall": 0.87, "precision": 0.855, "f1": 0.86},
     "noise": {"recall": 0.87, "precision": 0.88, "f1": 0.86},  # with hospital noise
     "all": {"recall": 0.895, "precision": 0.905, "f1": 0.895},  # with all augmentations
 }
-TARGETS = {"clean": 0.9, "speech": 0.8, "noise": 0.8}  # issue 9: F1 on held-out data
+TARGET_FA_PER_H, TARGET_RECALL = 1.0, 0.9  # issue 19
 
 
 def evaluate(model: Path, data: list[Path]) -> dict:
@@ -37,78 +40,127 @@ def evaluate(model: Path, data: list[Path]) -> dict:
     return json.loads(out.stdout)
 
 
-def _cell(v: float | None) -> str:
-    return "n/a" if v is None else f"{v:.3f}"
+def _f(v: float | None, digits: int = 3) -> str:
+    return "n/a" if v is None else f"{v:.{digits}f}"
 
 
-def markdown(doc: dict) -> str:
+def markdown(docs: dict[str, dict]) -> str:
+    names = list(docs)
+    first = docs[names[0]]
     lines = ["# Table I: cough detection", "",
-             f"{doc.get('clips', '?')} held-out clips, threshold {doc.get('threshold', '?')}; "
-             "speech and noise mixed at 5 dB SNR (aerosafe cough evaluate). Our clips are "
-             "synthetic (aerosafe cough synth, sources never seen in training): the figures "
-             "show the pipeline works, not how it does on real coughs; the paper's are "
-             "measured on recorded coughs. The false alarms below are on real audio.", "",
-             "| condition | recall | precision | F1 | paper recall | paper precision | "
-             "paper F1 | target F1 |", "|---|---|---|---|---|---|---|---|"]
+             f"{first.get('clips', '?')} held-out synthetic clips (aerosafe cough synth, sources "
+             "never seen in training or validation); speech and noise mixed at 5 dB SNR. "
+             "Each model's threshold was chosen on its validation split (the lowest at which "
+             "no validation source of real non-cough audio gives more than 1 cough event per "
+             "hour). The paper's figures are on recorded coughs; ours on synthetic ones.", "",
+             "| condition | " + " | ".join(f"{n} recall | {n} precision | {n} F1"
+                                           for n in names) + " | paper recall | paper F1 |",
+             "|---|" + "---|---|---|" * len(names) + "---|---|"]
     for c in CONDITIONS:
-        ours, paper = doc["conditions"].get(c, {}), PAPER[c]
-        target = TARGETS.get(c)
-        met = "" if target is None else (f">= {target} " + ("met" if ours.get("f1", 0) >= target
-                                                          else "NOT met"))
-        lines.append(f"| {c} | {_cell(ours.get('recall'))} | {_cell(ours.get('precision'))} | "
-                     f"{_cell(ours.get('f1'))} | {_cell(paper['recall'])} | "
-                     f"{_cell(paper['precision'])} | {_cell(paper['f1'])} | {met} |")
-    fa = doc.get("false_alarms_per_h")
-    lines += ["", "False alarms per hour on real non-cough audio "
-              f"({', '.join(doc.get('negatives', [])) or 'none'}): "
-              + ("not measured" if fa is None else f"{fa:.1f}") + " (aim: under 1).", ""]
-    if all(v is None for p in PAPER.values() for v in p.values()):
-        lines += ["The paper's values are not in our references: the paper columns read n/a.",
-                  ""]
-    return "\n".join(lines)
+        cells = []
+        for n in names:
+            s = docs[n]["conditions"].get(c, {})
+            cells += [_f(s.get("recall")), _f(s.get("precision")), _f(s.get("f1"))]
+        lines.append(f"| {c} | " + " | ".join(cells)
+                     + f" | {_f(PAPER[c]['recall'])} | {_f(PAPER[c]['f1'])} |")
+    lines += ["", "Thresholds: " + ", ".join(f"{n} {_f(docs[n].get('threshold'), 4)}"
+                                             for n in names) + ".", "",
+              "## False alarms per hour on real non-cough audio (test split)", "",
+              "| source | hours | " + " | ".join(f"{n} per h" for n in names) + " |",
+              "|---|---|" + "---|" * len(names)]
+    sources = sorted({s for n in names for s in docs[n].get("false_alarms_per_h", {})})
+    for s in sources:
+        hours = first.get("false_alarm_hours", {}).get(s)
+        lines.append(f"| {s} | {_f(hours, 3)} | "
+                     + " | ".join(_f(docs[n]["false_alarms_per_h"].get(s), 1) for n in names)
+                     + " |")
+    total_h = sum(first.get("false_alarm_hours", {}).values())
+    lines += ["", f"{len(sources)} sources, {total_h:.2f} h in all.", "",
+              "## Real recorded coughs", ""]
+    for n in names:
+        real = docs[n].get("real_coughs", {})
+        found = sum(v["detected"] for v in real.values())
+        files = sum(v["files"] for v in real.values())
+        per = ", ".join(f"{k} {v['detected']}/{v['files']}" for k, v in real.items())
+        lines.append(f"- {n}: {found} of {files} files ({per or 'none fetched'})")
+    lines += ["", "## Targets (issue 19)", ""]
+    for n in names:
+        d = docs[n]
+        worst = max(d.get("false_alarms_per_h", {}).values(), default=None)
+        recall = d["conditions"]["clean"]["recall"]
+        fa_ok = worst is not None and worst < TARGET_FA_PER_H
+        lines.append(f"- {n}: worst source {_f(worst, 1)} false alarms/h "
+                     f"({'met' if fa_ok else 'NOT met'}: under {TARGET_FA_PER_H:g}); "
+                     f"held-out recall {recall:.3f} "
+                     f"({'met' if recall >= TARGET_RECALL else 'NOT met'}: >= "
+                     f"{TARGET_RECALL}) at the same threshold")
+    return "\n".join(lines) + "\n"
 
 
-def figure(doc: dict, path: Path) -> None:
+def figure(docs: dict[str, dict], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    x = range(len(CONDITIONS))
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.bar([i - 0.2 for i in x], [doc["conditions"][c]["f1"] for c in CONDITIONS], 0.4,
-           label="ours")
-    paper = [PAPER[c]["f1"] for c in CONDITIONS]
-    if any(v is not None for v in paper):
-        ax.bar([i + 0.2 for i in x], [v or 0.0 for v in paper], 0.4, label="paper")
-    ax.set_xticks(list(x), CONDITIONS)
-    ax.set_ylim(0, 1.05)
-    ax.set_ylabel("F1 (cough)")
-    ax.set_title("Table I: cough detection per condition")
-    ax.legend()
+    names = list(docs)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [1, 2]})
+    width = 0.8 / (len(names) + 1)
+    for i, n in enumerate(names + ["paper"]):
+        f1 = [PAPER[c]["f1"] if n == "paper" else docs[n]["conditions"][c]["f1"]
+              for c in CONDITIONS]
+        a.bar([k + (i - len(names) / 2) * width for k in range(len(CONDITIONS))], f1, width,
+              label=n)
+    a.set_xticks(range(len(CONDITIONS)), CONDITIONS)
+    a.set_ylim(0, 1.05)
+    a.set_ylabel("F1 (cough), held-out synthetic clips")
+    a.legend(fontsize=8)
+    sources = sorted({s for n in names for s in docs[n].get("false_alarms_per_h", {})})
+    width = 0.8 / len(names)
+    for i, n in enumerate(names):
+        fa = [docs[n]["false_alarms_per_h"].get(s) or 0.0 for s in sources]
+        b.bar([k + (i - (len(names) - 1) / 2) * width for k in range(len(sources))],
+              [max(v, 0.1) for v in fa], width, label=n)
+    b.axhline(TARGET_FA_PER_H, color="k", lw=0.8, ls="--", label="target (1 per h)")
+    b.set_yscale("log")
+    b.set_xticks(range(len(sources)), sources, rotation=60, ha="right", fontsize=7)
+    b.set_ylabel("false alarms per hour (0 drawn at 0.1)")
+    b.legend(fontsize=8)
+    fig.suptitle("Table I: cough detection; real non-cough audio by source")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
+def _pairs(values: list[str], what: str) -> dict[str, Path]:
+    out = {}
+    for v in values:
+        name, sep, path = v.partition("=")
+        if not sep:
+            raise SystemExit(f"{what} {v!r}: give NAME=PATH (e.g. yamnet=runs/cough)")
+        out[name] = Path(path)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", type=Path)
+    parser.add_argument("--model", action="append", default=[], help="NAME=RUN_DIR")
     parser.add_argument("--data", type=Path, nargs="+")
-    parser.add_argument("--from", dest="saved", type=Path, default=None)
+    parser.add_argument("--from", dest="saved", action="append", default=[],
+                        help="NAME=FILE (aerosafe cough evaluate --json)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     if args.saved:
-        doc = json.loads(args.saved.read_text())
+        docs = {n: json.loads(p.read_text()) for n, p in _pairs(args.saved, "--from").items()}
     elif args.model and args.data:
-        doc = evaluate(args.model, args.data)
+        docs = {n: evaluate(p, args.data) for n, p in _pairs(args.model, "--model").items()}
     else:
-        parser.error("give --from FILE, or --model RUN_DIR and --data DIR...")
+        parser.error("give --from NAME=FILE..., or --model NAME=RUN_DIR... and --data DIR...")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "table1.json").write_text(json.dumps(doc, indent=2) + "\n")
-    (args.out / "table1.md").write_text(markdown(doc))
-    figure(doc, args.out / "table1.png")
-    print(markdown(doc))
+    (args.out / "table1.json").write_text(json.dumps(docs, indent=2) + "\n")
+    (args.out / "table1.md").write_text(markdown(docs))
+    figure(docs, args.out / "table1.png")
+    print(markdown(docs))
     print(f"wrote {args.out / 'table1.md'} and {args.out / 'table1.png'}")
 
 

@@ -7,11 +7,10 @@ level itself:
 
 1. :func:`level_db`: the level of every 10 ms frame, dB re full scale (digital silence sits at
    the floor, -120 dB);
-2. :func:`onsets`: frames where the level rose at least ``rise_db`` above the loudest of the
-   previous 40 ms, to at least ``above_floor_db`` over the recording's local floor (the 20th
-   percentile over +-1.5 s) and, within 50 ms, to no less than ``recent_db`` under the
-   loudest of the last 0.4 s (a bout's next cough, not a flicker in the last one's
-   reverberation), at least 0.15 s after the previous onset (a jump's first frame);
+2. :func:`onsets`: frames where the level rose at least ``rise_db`` above the *loudest* of
+   the previous 40 ms (a sound that starts, not a flicker in the reverberant tail of the last
+   one), to at least ``above_floor_db`` over the recording's local floor (the 20th percentile
+   over +-1.5 s), at least 0.15 s after the previous onset (a jump's first frame);
 3. :func:`find_events`: an onset is a cough when a window that holds the onset and the
    0.2 s after it scored at least ``threshold``; the event's ``confidence`` is the highest
    such score, ``end_s`` where the level falls back (25 dB under the event's peak, within
@@ -35,6 +34,7 @@ DEFAULT_HOP_S = 0.24
 FRAME_S = 0.01
 FLOOR_DB = -120.0
 HOLD_S = 0.2  # the part of a cough a window must hold to vouch for it
+TRIM_GUARD_S = 2.0  # the local floor looks 1.5 s around, a jump 0.4 s back
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,6 @@ class EventRule:
     """The onset and offset rule's parameters (see the module docstring)."""
 
     rise_db: float = 8.0
-    recent_db: float = 12.0
     weak_rise_db: float = 3.0
     above_floor_db: float = 10.0
     min_gap_s: float = 0.15
@@ -118,14 +117,7 @@ def onsets(level: np.ndarray, rule: EventRule = EventRule(),
         return np.zeros(0, int)
     jump = jumps(level)
     floor = _local_floor(level)
-    # as loud, within the next 50 ms, as the loudest of the last 0.4 s less recent_db: a new
-    # cough of a bout, not a flicker in the reverberant tail of the last one
-    ahead = np.array([level[k:k + 5].max() for k in range(len(level))])
-    back = int(0.4 / frame_s)
-    behind = np.array([level[max(0, k - back):k].max() if k else FLOOR_DB
-                       for k in range(len(level))])
-    cand = np.flatnonzero((jump >= rule.rise_db) & (level >= floor + rule.above_floor_db)
-                          & (ahead >= behind - rule.recent_db))
+    cand = np.flatnonzero((jump >= rule.rise_db) & (level >= floor + rule.above_floor_db))
     gap = max(1, int(round(rule.min_gap_s / frame_s)))
     keep: list[int] = []
     for k in cand:  # one onset per jump: its first frame
@@ -215,12 +207,14 @@ class EventStream:
     """:func:`find_events` over a live stream: feed windows' scores and the audio as it
     comes; :meth:`ready` returns each event once, when every window holding its onset has
     been scored (the newest window starts after the onset). The stream keeps the last
-    ``keep_s`` seconds."""
+    ``keep_s`` seconds (at least about 5 s)."""
 
     def __init__(self, rate: int, window_s: float, threshold: float, *,
                  rule: EventRule = EventRule(), keep_s: float = 8.0):
         self.rate, self.window_s, self.threshold, self.rule = rate, window_s, threshold, rule
-        self.keep = int(keep_s * rate)
+        # an event is final a window after its onset, the audio runs a window ahead of the
+        # scores, and the oldest TRIM_GUARD_S are not trusted: keep at least all of that
+        self.keep = int(max(keep_s, TRIM_GUARD_S + 2 * window_s + 1.0) * rate)
         self.audio = np.zeros(0)
         self.origin_s = 0.0  # time of self.audio[0]
         self.starts: list[float] = []
@@ -251,10 +245,15 @@ class EventStream:
         found = find_events(np.asarray(self.scores), starts, self.window_s, self.audio,
                             self.rate, self.threshold, self.rule)
         horizon = np.inf if final else self.starts[-1] - self.window_s
+        # once the oldest audio is dropped, the first seconds of the buffer lack the context
+        # the rule looks at (the level before a jump, the floor around it): events there were
+        # final, and emitted, long before
+        trusted = self.origin_s + (TRIM_GUARD_S if self.origin_s > 0 else 0.0)
         out = []
         for e in found:
             t = e.t_s + self.origin_s
-            if t <= self.last_emitted_s + self.rule.min_gap_s / 2 or t > horizon:
+            if t <= self.last_emitted_s + self.rule.min_gap_s / 2 or t > horizon \
+                    or t < trusted:
                 continue
             out.append(replace(e, t_s=t, end_s=None if e.end_s is None
                                else e.end_s + self.origin_s))

@@ -4,7 +4,8 @@ YAMNet (:mod:`.yamnet_model`) learnt AudioSet's 521 classes from about two milli
 clips, real coughs among them; the 1,024-dimensional embedding it computes for a 0.96 s
 window is the input of the *head*, a one-hidden-layer network (64 ReLU units, L2 ``alpha``
 1.0; ``hidden=0``: a logistic regression), fitted with scikit-learn on the project's clips
-(each cough six times: as it is and under the paper's augmentations), every window of the
+(each cough twelve times, as it is and under the paper's augmentations; each non-cough
+three times), every window of the
 real non-cough recordings it is given (``docs/real-audio.md``: speech, words, UI sounds, music,
 games, street) at random gains, and room backgrounds at many levels (:func:`backgrounds`:
 digital silence, the sim's quiet room, coloured noise from -90 to -20 dBFS, hum, level
@@ -16,8 +17,9 @@ steps). A window's score is the larger of two calibrated probabilities:
 
 Each path's logit is shifted so that its own threshold, chosen on a validation split (the
 lowest at which no source of validation real non-cough audio gives more than
-``target_fa_per_h`` cough events per hour, never below 0.5), lands at 0.5; the combined score's
-threshold is then chosen the same way (:func:`lowest_clean`).
+``target_fa_per_h`` cough events per hour, never below 0.5; where validation raised it, one
+more logit, ``margin``, as tens of minutes per source bound a rate loosely), lands at 0.5;
+the combined score's threshold is then chosen the same way (:func:`lowest_clean`).
 
 scikit-learn style (STYLE.md): ``fit`` learns ``layers_``, ``mean_``, ``scale_``, the shifts
 and ``threshold``; inference needs numpy and onnxruntime only (the ``[cough]`` extra), so a
@@ -95,23 +97,25 @@ class YamnetCoughDetector:
 
     kind = "yamnet"
 
-    def __init__(self, *, seed: int = 0, threshold: float = 0.5, copies: int = 6,
+    def __init__(self, *, seed: int = 0, threshold: float = 0.5, copies: int = 12,
                  hidden: int = 64, alpha: float = 1.0, prior: bool = True,
                  hop_s: float = DEFAULT_HOP_S,
                  snrs_db: Sequence[float] = (0, 5, 10, 20), gain_db: float = 10.0,
-                 shift_s: float = 0.1, target_fa_per_h: float = TARGET_FA_PER_H):
+                 shift_s: float = 0.1, target_fa_per_h: float = TARGET_FA_PER_H,
+                 margin: float = 1.0):
         self.seed, self.threshold, self.copies, self.hidden, self.alpha, self.prior = (
             seed, threshold, copies, hidden, alpha, prior)
         self.hop_s, self.snrs_db, self.gain_db, self.shift_s = (
             hop_s, tuple(snrs_db), gain_db, shift_s)
-        self.target_fa_per_h = target_fa_per_h
+        self.target_fa_per_h, self.margin = target_fa_per_h, margin
         self.frontend: FrontEnd = YAMNET_FRONTEND
 
     def get_params(self) -> dict[str, Any]:
         return {"seed": self.seed, "threshold": self.threshold, "copies": self.copies,
                 "hidden": self.hidden, "alpha": self.alpha, "prior": self.prior,
                 "hop_s": self.hop_s, "snrs_db": list(self.snrs_db), "gain_db": self.gain_db,
-                "shift_s": self.shift_s, "target_fa_per_h": self.target_fa_per_h}
+                "shift_s": self.shift_s, "target_fa_per_h": self.target_fa_per_h,
+                "margin": self.margin}
 
     # ---- learning ---------------------------------------------------------------------
     def fit(self, clips: Sequence[Clip], *, negatives: Sequence[Recording] = (),
@@ -131,12 +135,15 @@ class YamnetCoughDetector:
         audio = [load_clip(c, self.frontend) for c in clips]
         speech, noise = augmentation_pools(clips, audio)
         rooms = backgrounds(rng, 160, n + n // 4)
-        noise = noise + rooms[2:] + [r.audio for r in negatives]
+        # mixed behind the coughs: the clips' own noise and the room backgrounds; not the real
+        # recordings (coughs over music at 0 dB taught the head that music is coughing: the
+        # validation threshold rose to 0.9998, its recall fell to 0.52)
+        noise = noise + rooms[2:]
         augment = Augmenter(speech, noise, snrs_db=self.snrs_db, gain_db=self.gain_db,
                             shift_s=self.shift_s)
         windows, labels = [], []
-        for c, a in zip(clips, audio, strict=True):
-            for k in range(self.copies):
+        for c, a in zip(clips, audio, strict=True):  # non-coughs: a quarter as many copies
+            for k in range(self.copies if c.is_cough else max(1, self.copies // 4)):
                 w = _window(a, n, rng)
                 windows.append(w if k == 0 else augment(w, rng))
                 labels.append(int(c.is_cough))
@@ -212,10 +219,11 @@ class YamnetCoughDetector:
         """Each path's threshold, then the combined one: the lowest at which no validation
         recording gives a cough event (at most ``target_fa_per_h`` of them)."""
         scored = [(r, *self._paths(r.audio)) for r in recordings]
-        self.head_shift_ = -_logit(self._lowest_clean([(r, h, st) for r, h, _, st in scored]))
+        self.head_shift_ = -self._guarded(self._lowest_clean([(r, h, st)
+                                                              for r, h, _, st in scored]))
         if self.prior:
-            self.prior_shift_ = -_logit(self._lowest_clean([(r, p, st)
-                                                            for r, _, p, st in scored]))
+            self.prior_shift_ = -self._guarded(self._lowest_clean([(r, p, st)
+                                                                   for r, _, p, st in scored]))
         combined = [(r, self._combine(h, p), st) for r, h, p, st in scored]
         self.threshold = self._lowest_clean(combined)
         hours = {r.name: 0.0 for r in recordings}
@@ -229,6 +237,12 @@ class YamnetCoughDetector:
                 if truth.any() else None
             report["clips"] = len(clips)
         self.validation_ = report
+
+    def _guarded(self, threshold: float) -> float:
+        """The logit of a path's threshold: where validation raised it above the 0.5 floor
+        (just above its loudest false alarm), ``margin`` more, as a few tens of minutes per
+        source bound the rate loosely."""
+        return _logit(threshold) + (self.margin if threshold > 0.5 else 0.0)
 
     def _lowest_clean(self, scored: Sequence[tuple[Recording, np.ndarray, np.ndarray]]
                       ) -> float:
@@ -365,9 +379,9 @@ def lowest_clean(scored: Sequence[tuple[Recording, np.ndarray, np.ndarray]], win
                 s, st, window_s, r.audio, SAMPLE_RATE_HZ, grid[mid]))
         ok = all(counts[k] / hours[k] <= target_fa_per_h for k in counts)
         lo, hi = (lo, mid) if ok else (mid + 1, hi)
-    if lo >= len(grid):  # even the highest score fires: just above it
-        return float(np.nextafter(grid[-1], 1.0))
-    return float(grid[lo])
+    if lo == 0:
+        return float(grid[0])  # the floor is clean
+    return float(np.nextafter(grid[lo - 1], 1.0))  # just above the loudest false alarm
 
 
 def choose_threshold(model: Any, recordings: Sequence[Recording],

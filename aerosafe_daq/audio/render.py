@@ -4,7 +4,8 @@
 size and renders what each microphone of the array hears (layout:
 :func:`aerosafe_daq.audio.localize.mic_positions`): image sources up to the order the RT60
 needs, wall absorption from the RT60 by Sabine's formula (``pyroomacoustics.inverse_sabine``),
-then white background noise at a set SNR. :func:`cough_burst` is a cough-like test signal and
+then white background noise at a set SNR. :func:`cough_sound` is the sim's cough (the synthetic
+cough model of :mod:`.synth`), :func:`cough_burst` a broadband cough-like test signal, and
 :func:`cough_source_m` the usual source point, a cell's centre at mouth height.
 
 pyroomacoustics is imported when rendering, so the module loads without it (``audio`` extra).
@@ -28,6 +29,26 @@ LEAD_S = 0.05
 
 class RenderError(AerosafeError, ValueError):
     """A render cannot be made: no array, a source outside the room, an impossible RT60."""
+
+
+def cough_sound(samplerate_hz: int = SAMPLERATE_HZ, seed: int = 0) -> np.ndarray:
+    """A cough as :mod:`.synth` makes them (one cougher per ``seed``: formants, decay, a weak
+    voice or none), peak 1, at ``samplerate_hz``: the sound the sim's cougher makes, so a
+    detector trained on synthetic clips hears the sim's coughs."""
+    from .frontend import to_mono_16k
+    from .synth import cough
+
+    rng = np.random.default_rng(seed)
+    formants = np.array([rng.uniform(450, 750), rng.uniform(1000, 1600),
+                         rng.uniform(2200, 2900)])
+    x = cough(rng, formants, rng.uniform(90, 200), 0.45, False, decay_s=0.2,
+              bandwidth_hz=120.0, explosive=0.5)
+    if samplerate_hz != 16000:
+        x = to_mono_16k(x, 16000, samplerate_hz)
+    # the explosive phase is broadband turbulence as well: it is what the array localizes
+    burst = cough_burst(samplerate_hz, duration_s=0.08, seed=seed)
+    x[:len(burst)] += 0.7 * burst
+    return x / np.max(np.abs(x))
 
 
 def cough_burst(samplerate_hz: int = SAMPLERATE_HZ, duration_s: float = 0.4,

@@ -239,7 +239,7 @@ def _localized(found: list, file: Path, bed, window_s: float) -> tuple[list, str
                        f"array {channels}")
     out = []
     for d in found:
-        lo = round(d.t_s * rate)
+        lo = max(0, round((d.t_s - 0.1) * rate))  # the onset and the quiet just before it
         block = audio[lo:lo + round(window_s * rate)].T
         try:
             out.append(replace(d, cell=localize(block, rate, bed).cell))

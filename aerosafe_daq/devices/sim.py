@@ -274,9 +274,9 @@ class SimMicrophone(SimDevice):
             return None
         if where not in self._cough_cache:
             try:
-                from ..audio.render import LEAD_S, cough_burst, render_at_array
+                from ..audio.render import LEAD_S, cough_sound, render_at_array
                 mouth = mouth_position(testbed, *where, self.world.mouth_height_m)
-                audio = render_at_array(cough_burst(self.samplerate, seed=self.world.seed),
+                audio = render_at_array(cough_sound(self.samplerate, seed=self.world.seed),
                                         tuple(mouth), testbed, self.samplerate, snr_db=None)
             except ImportError:
                 log.warning("%s: coughs are silent in the sim without pyroomacoustics "

@@ -20,12 +20,13 @@ def burst(rng, seconds: float, level: float = 0.5, decay_s: float = 0.06) -> np.
     return level * rng.standard_normal(len(t)) * np.exp(-t / decay_s)
 
 
-def recording(onsets_s, seconds: float = 4.0, floor: float = 1e-3, seed: int = 0):
-    """Quiet room noise at ``floor`` rms and a 0.25 s noise burst at each onset."""
+def recording(onsets_s, seconds: float = 4.0, floor: float = 1e-3, seed: int = 0,
+              length_s: float = 0.25, decay_s: float = 0.06):
+    """Quiet room noise at ``floor`` rms and a noise burst at each onset."""
     rng = np.random.default_rng(seed)
     x = rng.normal(0.0, floor, int(seconds * FS))
     for t in onsets_s:
-        b = burst(rng, 0.25)
+        b = burst(rng, length_s, decay_s=decay_s)
         lo = int(t * FS)
         x[lo:lo + len(b)] += b[:len(x) - lo]
     return x
@@ -114,9 +115,10 @@ def test_an_onset_is_the_first_frame_of_a_jump():
     assert events.onsets(level).tolist() == [40]
 
 
-@pytest.mark.parametrize("block_s", [0.24, 0.1])
-def test_the_stream_gives_each_event_once_and_as_the_file_does(block_s):
-    x = recording([0.50, 0.95, 2.40, 5.1], seconds=7.0)
+@pytest.mark.parametrize("block_s, decay_s", [(0.24, 0.06), (0.1, 0.06), (0.1, 0.2)])
+def test_the_stream_gives_each_event_once_and_as_the_file_does(block_s, decay_s):
+    """Also with long reverberant tails, which the stream's 4 s buffer cuts through."""
+    x = recording([0.50, 1.45, 2.40, 5.1, 9.3], seconds=12.0, length_s=1.2, decay_s=decay_s)
     scores, starts = all_windows(x)
     whole = find_events(scores, starts, WINDOW_S, x, FS, 0.5)
     stream = EventStream(FS, WINDOW_S, 0.5, keep_s=4.0)
@@ -145,3 +147,15 @@ def test_a_reverberant_tail_is_not_a_new_cough_but_a_bouts_next_cough_is():
     x[lo:lo + len(second)] += second[:len(x) - lo]
     found = events.onsets(events.level_db(x, FS)) * events.FRAME_S
     assert found.tolist() == pytest.approx([0.5, 0.95])
+
+
+def test_sound_coming_back_after_a_dropout_is_not_an_onset():
+    """Steady room noise with 50 ms dropouts of digital silence: each time the noise comes
+    back the level jumps 40 dB, but only back to the room's floor, not 10 dB over it."""
+    rng = np.random.default_rng(5)
+    x = rng.normal(0, 1e-3, 4 * FS)
+    for at in (1.0, 2.5):
+        x[int(at * FS):int((at + 0.05) * FS)] = 0.0
+    assert events.onsets(events.level_db(x, FS)).tolist() == []
+    x[int(3.2 * FS):int(3.2 * FS) + 480] = rng.normal(0, 1e-2, 480)  # +20 dB: a real start
+    assert (events.onsets(events.level_db(x, FS)) * events.FRAME_S).tolist() == [3.2]

@@ -109,8 +109,9 @@ def test_lowest_clean_threshold_is_just_above_the_loudest_false_alarm():
     holds = (starts <= 2.0) & (starts + 0.96 >= 2.2)
     scores[holds] = 0.8
     r = Recording("street", x)
-    t = lowest_clean([(r, scores, starts)], 0.96)
-    assert 0.8 < t < 0.8 + 1e-9  # 1 event in 5 s is 720 per hour: it must not fire
+    quiet = (Recording("speech", rng.normal(0, 1e-3, 5 * FS)), np.full(len(starts), 0.9), starts)
+    t = lowest_clean([quiet, (r, scores, starts)], 0.96)
+    assert 0.8 < t < 0.8 + 1e-9  # 1 event in 5 s is 720 per hour: no source may fire
     scores[holds] = 0.3  # nothing fires: the floor
     assert lowest_clean([(r, scores, starts)], 0.96) == 0.5
 
@@ -169,3 +170,9 @@ def test_a_model_without_onnxruntime_says_how_to_install(monkeypatch):
 
     with pytest.raises(ModelError, match=r"aerosafe-daq\[cough\]"):
         YAMNet()
+
+
+def test_a_threshold_validation_raised_gets_the_margin_and_the_floor_does_not():
+    model = YamnetCoughDetector(margin=1.0)
+    assert model._guarded(0.5) == 0.0  # the floor: validation did not raise it
+    assert model._guarded(0.9) == pytest.approx(np.log(9.0) + 1.0)
