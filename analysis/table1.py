@@ -40,6 +40,16 @@ def evaluate(model: Path, data: list[Path]) -> dict:
     return json.loads(out.stdout)
 
 
+def wilson(k: float, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The 95 % Wilson interval of a proportion ``k / n``."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
 def _f(v: float | None, digits: int = 3) -> str:
     return "n/a" if v is None else f"{v:.{digits}f}"
 
@@ -63,20 +73,41 @@ def markdown(docs: dict[str, dict]) -> str:
             cells += [_f(s.get("recall")), _f(s.get("precision")), _f(s.get("f1"))]
         lines.append(f"| {c} | " + " | ".join(cells)
                      + f" | {_f(PAPER[c]['recall'])} | {_f(PAPER[c]['f1'])} |")
+    coughs = first.get("coughs")
+    if coughs:
+        spans = []
+        for n in names:
+            r = docs[n]["conditions"]["clean"]["recall"]
+            lo, hi = wilson(round(r * coughs), coughs)
+            spans.append(f"{n} {r:.3f} ({lo:.3f}-{hi:.3f})")
+        lines += ["", f"Clean recall with its 95 % Wilson interval over {coughs} held-out "
+                  "coughs: " + "; ".join(spans) + "."]
     lines += ["", "Thresholds: " + ", ".join(f"{n} {_f(docs[n].get('threshold'), 4)}"
                                              for n in names) + ".", "",
               "## False alarms per hour on real non-cough audio (test split)", "",
-              "| source | hours | " + " | ".join(f"{n} per h" for n in names) + " |",
-              "|---|---|" + "---|" * len(names)]
+              "The trivial detector beside them calls every onset a cough (what the event rule "
+              "alone would report).", "",
+              "| source | hours | every onset, per h | " + " | ".join(f"{n} per h" for n in names)
+              + " |", "|---|---|---|" + "---|" * len(names)]
     sources = sorted({s for n in names for s in docs[n].get("false_alarms_per_h", {})})
     for s in sources:
         hours = first.get("false_alarm_hours", {}).get(s)
-        lines.append(f"| {s} | {_f(hours, 3)} | "
+        onsets = first.get("onsets_per_h", {}).get(s)
+        lines.append(f"| {s} | {_f(hours, 3)} | {_f(onsets, 0)} | "
                      + " | ".join(_f(docs[n]["false_alarms_per_h"].get(s), 1) for n in names)
                      + " |")
     total_h = sum(first.get("false_alarm_hours", {}).values())
-    lines += ["", f"{len(sources)} sources, {total_h:.2f} h in all.", "",
-              "## Real recorded coughs", ""]
+    lines += ["", f"{len(sources)} sources, {total_h:.2f} h in all."]
+    for n in names:
+        hours = docs[n].get("false_alarm_hours", {})
+        events = sum(docs[n]["false_alarms_per_h"][k] * hours[k] for k in hours
+                     if docs[n]["false_alarms_per_h"].get(k) is not None)
+        bound = (3.0 if round(events) == 0 else None)
+        lines.append(f"- {n}: {round(events)} events in {sum(hours.values()):.2f} h pooled"
+                     + (f"; with none, the 95 % upper bound on the pooled rate is "
+                        f"{bound / sum(hours.values()):.1f} per h (rule of three): this much "
+                        "test audio cannot show a rate under 1 per h" if bound else "") + ".")
+    lines += ["", "## Real recorded coughs", ""]
     for n in names:
         real = docs[n].get("real_coughs", {})
         found = sum(v["detected"] for v in real.values())

@@ -34,6 +34,7 @@ MODEL_JSON, WEIGHTS_PT = "model.json", "weights.pt"
 FORMAT = "aerosafe-cough-cnn/1"
 CONFIGS: dict[str, dict[str, Any]] = {
     "default": {"epochs": 30, "batch_size": 32, "lr": 3e-3},
+    "short": {"epochs": 8, "batch_size": 32, "lr": 3e-3},  # Table I's baseline row
     "tiny": {"epochs": 2, "batch_size": 16, "lr": 3e-3},
 }
 Progress = Callable[[int, int, str], None]
@@ -359,12 +360,17 @@ def evaluate_conditions(model: CoughDetector, clips: Sequence[Clip], *, seed: in
 
 def false_alarms_by_source(model: Any, recordings: Sequence[Any]) -> dict[str, dict]:
     """Cough events per hour of real non-cough recordings (each with ``name`` and 16 kHz
-    ``audio``), by source: ``{name: {"events", "hours", "per_h"}}``."""
+    ``audio``), by source: ``{name: {"events", "hours", "per_h", "onsets"}}``; ``onsets`` is
+    the trivial detector's count, one that calls every onset a cough."""
+    from .events import level_db, onsets
+
     out: dict[str, dict] = {}
+    rate = model.frontend.sample_rate_hz
     for r in recordings:
-        row = out.setdefault(r.name, {"events": 0, "hours": 0.0})
+        row = out.setdefault(r.name, {"events": 0, "hours": 0.0, "onsets": 0})
         row["events"] += len(model.detect(r.audio))
-        row["hours"] += len(r.audio) / model.frontend.sample_rate_hz / 3600
+        row["hours"] += len(r.audio) / rate / 3600
+        row["onsets"] += len(onsets(level_db(r.audio, rate)))  # every onset called a cough
     for row in out.values():
         row["per_h"] = row["events"] / row["hours"] if row["hours"] else None
     return out

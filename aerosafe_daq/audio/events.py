@@ -239,8 +239,8 @@ class EventStream:
         return self.ready()
 
     def ready(self, final: bool = False) -> list[Detection]:
-        if not self.scores:
-            return []
+        if not self.scores or max(self.scores) < self.threshold:
+            return []  # no window vouches for anything: no event can come of the buffer
         starts = np.asarray(self.starts) - self.origin_s
         found = find_events(np.asarray(self.scores), starts, self.window_s, self.audio,
                             self.rate, self.threshold, self.rule)

@@ -58,7 +58,8 @@ def train(
     holdout: float = typer.Option(0.25, help="Share of sources kept out for evaluate."),
     validation: float = typer.Option(0.2, help="Share of the training sources kept out to "
                                      "choose the threshold."),
-    config: str = typer.Option("default", help="default, or tiny (CI: a fast, weak model)."),
+    config: str = typer.Option("default", help="default; short (the CNN: 8 epochs, not 30); "
+                               "tiny (CI: a fast, weak model)."),
     seed: int = typer.Option(0, help="Seed of the split, the augmentations and the weights."),
 ) -> None:
     """Train a cough detector on the clips of the training sources and real non-cough audio,
@@ -99,7 +100,7 @@ def train(
           f"{len(val_clips)} clips and {_hours(splits['validation']):.2f} h); wrote {out}")
 
 
-YAMNET_CONFIGS = {"default": {}, "tiny": {"copies": 2, "hidden": 0}}
+YAMNET_CONFIGS = {"default": {}, "short": {"copies": 6}, "tiny": {"copies": 2, "hidden": 0}}
 
 
 @cough_app.command("evaluate")
@@ -137,6 +138,8 @@ def evaluate(
               "validation": getattr(model, "validation_", {}), "conditions": table,
               "clips": len(held), "false_alarms_per_h": {k: v["per_h"] for k, v in fa.items()},
               "false_alarm_hours": {k: v["hours"] for k, v in fa.items()},
+              "onsets_per_h": {k: v["onsets"] / v["hours"] for k, v in fa.items() if v["hours"]},
+              "coughs": sum(c.is_cough for c in held),
               "real_coughs": real}
     if as_json:
         print(json.dumps(result))
@@ -270,9 +273,10 @@ def _real_splits(names: list[str], wanted: tuple[str, ...]) -> dict[str, list]:
             parts = real.split(name, progress=lambda m: print(m, file=sys.stderr, flush=True))
             for k in wanted:
                 out[k] += [Recording(name, a) for a in parts[k]]
-        elif Path(name).exists():
-            if "train" in wanted:
-                out["train"].append(Recording(Path(name).name, load_clip(Path(name))))
+        elif Path(name).exists():  # a file: all of it trained on, or all of it tested
+            part = "train" if "train" in wanted else "test" if "test" in wanted else None
+            if part:
+                out[part].append(Recording(Path(name).name, load_clip(Path(name))))
         else:
             raise ArgumentError(f"--negatives {name!r}: no such file, nor real or one of "
                                 f"{', '.join(real.names('other'))}")
@@ -285,7 +289,11 @@ def _real_coughs(model) -> dict[str, dict]:
 
     out = {}
     for name in real.names("cough"):
-        files = real.split(name)["test"]
+        try:
+            files = real.split(name)["test"]
+        except real.RealAudioError as exc:  # a smoke test: say why and go on
+            print(f"real coughs {name}: not scored ({exc})", file=sys.stderr)
+            continue
         detected = sum(bool(model.detect(a)) for a in files)
         out[name] = {"files": len(files), "detected": detected}
     return out

@@ -1,5 +1,6 @@
 """``aerosafe cough synth | train | evaluate | detect`` end to end on a small synthetic clip
-folder with the tiny configuration, and their one-line errors."""
+folder with the tiny configuration (the default YAMNet model, and the CNN baseline), and their
+one-line errors. Real audio is not fetched: a local file stands in for it."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ from typer.testing import CliRunner
 
 from aerosafe_daq.cli import app
 
-pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+pytest.importorskip("sklearn")
 
 
 def invoke(*args: str):
@@ -48,18 +50,36 @@ def test_synth_writes_the_documented_layout(folder):
 
 def test_train_writes_a_run_folder_with_the_front_end(run):
     meta = json.loads((run / "model.json").read_text())
-    assert meta["frontend"]["patch_frames"] == 96 and (run / "weights.pt").exists()
-    assert meta["negatives"] == [str(run.parent / "room.wav")]
+    assert meta["format"] == "aerosafe-cough-yamnet/1" and (run / "head.npz").exists()
+    # YAMNet's front end: log(mel + 0.001), patches every 48 frames
+    assert meta["frontend"]["log_offset"] == 0.001 and meta["frontend"]["patch_hop_frames"] == 48
+    assert meta["negatives"] == ["room.wav"] and meta["params"]["hop_s"] == 0.24
 
 
-def test_evaluate_json_has_table_one_and_false_alarms(run, folder):
+def test_the_cnn_baseline_trains_too(folder):
+    pytest.importorskip("torch")
+    out = folder / "cnn"
+    result = invoke("cough", "train", "--model", "cnn", "--data", str(folder / "clips"), "--out",
+                    str(out), "--config", "tiny", "--holdout", "0.5", "--negatives",
+                    str(folder / "room.wav"))
+    assert result.exit_code == 0, result.output
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["format"] == "aerosafe-cough-cnn/1" and (out / "weights.pt").exists()
+    result = invoke("cough", "detect", str(folder / "room.wav"), "--model", str(out), "--json")
+    assert result.exit_code == 0 and json.loads(result.stdout)["detections"] == []
+
+
+def test_evaluate_json_has_table_one_and_false_alarms_by_source(run, folder):
     result = invoke("cough", "evaluate", "--model", str(run), "--data", str(folder / "clips"),
-                    "--negatives", str(folder / "room.wav"), "--json")
+                    "--negatives", str(folder / "room.wav"), "--no-coughs", "--json")
     assert result.exit_code == 0, result.output
     out = json.loads(result.stdout)
     assert list(out["conditions"]) == ["clean", "speech", "noise", "all"]
     assert set(out["conditions"]["clean"]) == {"recall", "precision", "f1"}
-    assert isinstance(out["false_alarms_per_h"], float)
+    # the file is all test; steady noise never gives an event
+    assert out["false_alarms_per_h"] == {"room.wav": 0.0}
+    assert out["false_alarm_hours"]["room.wav"] == pytest.approx(5 / 3600)
+    assert out["model"] == "yamnet" and out["threshold"] == 0.5 and out["real_coughs"] == {}
 
 
 def test_detect_json_lists_detections_with_a_null_cell(run, folder):
@@ -67,14 +87,16 @@ def test_detect_json_lists_detections_with_a_null_cell(run, folder):
     result = invoke("cough", "detect", str(cough), "--model", str(run), "--threshold", "0",
                     "--json")
     assert result.exit_code == 0, result.output
-    found = json.loads(result.stdout)["detections"]
-    assert len(found) == 1 and set(found[0]) == {"t_s", "confidence", "cell"}
-    assert found[0]["cell"] is None
+    line = json.loads(result.stdout)
+    assert line["path"] == str(cough) and line["duration_s"] == 1.0
+    found = line["detections"]
+    assert 1 <= len(found) <= 2  # a clip holds one cough or a bout of two
+    assert set(found[0]) == {"t_s", "end_s", "confidence", "cell"} and found[0]["cell"] is None
 
 
-def test_detect_a_missing_file_is_one_line_exit_2(run):
+def test_detect_a_missing_file_is_one_line_exit_1(run):
     result = invoke("cough", "detect", "nowhere.wav", "--model", str(run))
-    assert result.exit_code == 2 and "no such file" in result.output
+    assert result.exit_code == 1 and "nowhere.wav: no such file" in result.stderr
     assert "Traceback" not in result.output
 
 
@@ -85,9 +107,9 @@ def test_train_on_a_folder_in_no_layout_names_the_layouts(tmp_path):
 
 def test_evaluate_prints_table_one(run, folder):
     result = invoke("cough", "evaluate", "--model", str(run), "--data", str(folder / "clips"),
-                    "--negatives", str(folder / "room.wav"))
+                    "--negatives", str(folder / "room.wav"), "--no-coughs")
     assert result.exit_code == 0, result.output
-    assert "Table I" in result.output and "false alarms per hour" in result.output
+    assert "Table I" in result.output and "room.wav" in result.output
 
 
 def test_evaluate_on_training_sources_only_asks_for_held_out_data(run, folder):
@@ -126,7 +148,10 @@ def test_detect_with_a_testbed_gives_the_cell_of_a_4_channel_recording(run, fold
                     "--testbed", str(TESTBED), "--json")
     assert result.exit_code == 0, result.output
     found = json.loads(result.stdout)["detections"]
-    assert found and found[0]["t_s"] == 0.0 and found[0]["cell"] == list(cell)
+    # the render's sound starts at 0.2 s (its 0.05 s lead of 20 dB-down noise, then the
+    # cough, within the 0.15 s one onset covers)
+    assert found and found[0]["t_s"] == pytest.approx(0.2, abs=0.011)
+    assert found[0]["cell"] == list(cell)
 
 
 def test_detect_with_a_testbed_leaves_a_mono_file_without_a_cell(run, folder):

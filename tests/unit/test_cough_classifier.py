@@ -217,7 +217,8 @@ def test_false_alarms_are_counted_per_source_and_hour(trained):
                   Recording("quiet", rng.normal(0, 1e-3, 5 * 16000)),
                   Recording("noise", rng.normal(0, 0.1, 20 * 16000))]
     out = classifier.false_alarms_by_source(trained, recordings)
-    assert out["quiet"] == {"events": 0, "hours": pytest.approx(15 / 3600), "per_h": 0.0}
+    assert out["quiet"] == {"events": 0, "hours": pytest.approx(15 / 3600), "per_h": 0.0,
+                            "onsets": 0}
     n = out["noise"]
     assert n["hours"] == pytest.approx(20 / 3600) and n["per_h"] == n["events"] / n["hours"]
     assert n["events"] == 0  # steady noise has no onset, whatever the CNN says
