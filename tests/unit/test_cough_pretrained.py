@@ -89,7 +89,10 @@ def test_coughs_are_found_at_their_onsets(data, model):
     found = model.detect(x)
     hits = [min(found, key=lambda e: abs(e.t_s - at)) for at in onsets]
     assert sum(abs(e.t_s - at) < 0.05 for e, at in zip(hits, onsets, strict=True)) >= 2
-    assert len(found) <= 3 + 1  # at most one extra event from a bout's second cough
+    # nothing outside the clips, and at most two events per clip (a clip is one cough or a
+    # bout of two)
+    per_clip = [sum(at <= e.t_s < at + 1.0 for e in found) for at in onsets]
+    assert sum(per_clip) == len(found) and max(per_clip) <= 2
 
 
 def test_thresholds_are_chosen_on_validation_and_never_below_half(model):
