@@ -68,6 +68,15 @@ def load_clip(clip: Clip | Path, frontend: FrontEnd | None = None) -> np.ndarray
     return to_mono_16k(audio, rate, (frontend or FrontEnd()).sample_rate_hz)
 
 
+def crop_window(a: np.ndarray, n: int, rng: np.random.Generator | None) -> np.ndarray:
+    """``n`` samples of a clip: a random stretch (``rng``) or the centred one (``None``);
+    a shorter clip zero-padded at the end."""
+    if len(a) < n:
+        return np.pad(a, (0, n - len(a)))
+    start = int(rng.integers(0, len(a) - n + 1)) if rng is not None else (len(a) - n) // 2
+    return a[start:start + n]
+
+
 def active_power(x: np.ndarray, frame: int = 160, floor_db: float = 30.0) -> float:
     """Mean power over the active 10 ms frames of ``x`` (those within ``floor_db`` of the
     loudest), so a short cough's SNR is not diluted by the silence around it."""
@@ -215,11 +224,7 @@ class CoughDetector:
         return out
 
     def _window(self, a: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
-        n = self.frontend.patch_samples
-        if len(a) < n:
-            return np.pad(a, (0, n - len(a)))
-        start = int(rng.integers(0, len(a) - n + 1)) if rng is not None else (len(a) - n) // 2
-        return a[start:start + n]
+        return crop_window(a, self.frontend.patch_samples, rng)
 
     def _normalize(self, x: np.ndarray) -> np.ndarray:
         return ((x - self.mean_) / self.std_).astype(np.float32)

@@ -110,13 +110,14 @@ def jumps(level: np.ndarray, look: int = 4) -> np.ndarray:
     return np.where(np.isfinite(out), out, level - FLOOR_DB)
 
 
-def onsets(level: np.ndarray, rule: EventRule = EventRule(),
-           frame_s: float = FRAME_S) -> np.ndarray:
-    """Frame indices of the onsets in a level track (see the module docstring)."""
+def onsets(level: np.ndarray, rule: EventRule = EventRule(), frame_s: float = FRAME_S,
+           floor: np.ndarray | None = None) -> np.ndarray:
+    """Frame indices of the onsets in a level track (see the module docstring); ``floor``:
+    its local floor, when the caller has it already."""
     if len(level) < 2:
         return np.zeros(0, int)
     jump = jumps(level)
-    floor = _local_floor(level)
+    floor = _local_floor(level) if floor is None else floor
     cand = np.flatnonzero((jump >= rule.rise_db) & (level >= floor + rule.above_floor_db))
     gap = max(1, int(round(rule.min_gap_s / frame_s)))
     keep: list[int] = []
@@ -146,7 +147,7 @@ def find_events(scores: np.ndarray, starts_s: np.ndarray, window_s: float, x: np
     if len(level) == 0 or len(scores) == 0:
         return []
     floor = _local_floor(level)
-    found = onsets(level, rule)
+    found = onsets(level, rule, floor=floor)
     times = found * FRAME_S
     events: list[Detection] = []
     for i, (k, t) in enumerate(zip(found, times, strict=True)):
@@ -192,15 +193,6 @@ def window_starts(n_samples: int, rate: int, hop_s: float) -> np.ndarray:
     duration = n_samples / rate
     count = max(1, int(np.ceil(duration / hop_s - 1e-9)))
     return np.arange(count) * hop_s
-
-
-def windows(x: np.ndarray, rate: int, window_samples: int, hop_s: float
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """``(starts_s, (n, window_samples) windows)`` of ``x``, the tail zero-padded."""
-    starts = window_starts(len(x), rate, hop_s)
-    idx = np.round(starts * rate).astype(int)
-    padded = np.pad(np.asarray(x, np.float64), (0, window_samples))
-    return starts, np.stack([padded[i:i + window_samples] for i in idx])
 
 
 class EventStream:

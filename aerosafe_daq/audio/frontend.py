@@ -92,9 +92,11 @@ class FrontEnd:
         """``(patches, starts_s)``: a patch starting every ``hop_s`` (rounded to whole
         frames) while one still starts inside the 16 kHz mono ``audio``; the end is
         zero-padded, so the tail is scored and a short recording gives one patch."""
+        from .events import window_starts
+
         hop_frames = max(1, int(round(hop_s * self.sample_rate_hz / self.hop_samples)))
         hop = hop_frames * self.hop_samples
-        count = max(1, -(-len(audio) // hop))
+        count = len(window_starts(len(audio), self.sample_rate_hz, hop / self.sample_rate_hz))
         padded = np.pad(np.asarray(audio, np.float64), (0, self.patch_samples))
         log_mel = self.log_mel(padded[:(count - 1) * hop + self.patch_samples])
         idx = (np.arange(count)[:, None] * hop_frames + np.arange(self.patch_frames)[None, :])

@@ -41,7 +41,7 @@ import numpy as np
 
 from .. import __version__
 from ..models.base import ModelError
-from .classifier import Augmenter, augmentation_pools, load_clip
+from .classifier import Augmenter, augmentation_pools, crop_window, load_clip
 from .events import DEFAULT_HOP_S, Detection, find_events
 from .frontend import SAMPLE_RATE_HZ, FrontEnd, to_mono_16k
 from .synth import Clip, _colored_noise
@@ -144,7 +144,7 @@ class YamnetCoughDetector:
         windows, labels = [], []
         for c, a in zip(clips, audio, strict=True):  # non-coughs: a quarter as many copies
             for k in range(self.copies if c.is_cough else max(1, self.copies // 4)):
-                w = _window(a, n, rng)
+                w = crop_window(a, n, rng)
                 windows.append(w if k == 0 else augment(w, rng))
                 labels.append(int(c.is_cough))
         windows += [r[:n] for r in rooms]
@@ -226,10 +226,8 @@ class YamnetCoughDetector:
                                                                    for r, _, p, st in scored]))
         combined = [(r, self._combine(h, p), st) for r, h, p, st in scored]
         self.threshold = self._lowest_clean(combined)
-        hours = {r.name: 0.0 for r in recordings}
-        for r in recordings:
-            hours[r.name] += len(r.audio) / SAMPLE_RATE_HZ / 3600
-        report: dict[str, Any] = {"threshold": self.threshold, "hours": hours}
+        report: dict[str, Any] = {"threshold": self.threshold,
+                                  "hours": hours_by_source(recordings)}
         if clips:
             probs = self.predict_windows([load_clip(c, self.frontend) for c in clips])
             truth = np.array([c.is_cough for c in clips])
@@ -267,14 +265,11 @@ class YamnetCoughDetector:
 
     def _paths(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Raw head and prior probabilities of every window of ``x`` and the starts."""
-        patches, starts = self._patches(x)
+        patches, starts = self.frontend.hop_patches(x, self.hop_s)
         if len(patches) == 0:
             return np.zeros(0), np.zeros(0), starts
         head, prior = self._logits(patches)
         return _sigmoid(head), _sigmoid(prior), starts
-
-    def _patches(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self.frontend.hop_patches(x, self.hop_s)
 
     def predict_patches(self, patches: np.ndarray) -> np.ndarray:
         """Cough score of each ``(96, 64)`` log-mel patch (YAMNet's front end)."""
@@ -286,7 +281,7 @@ class YamnetCoughDetector:
     def predict_windows(self, windows: Sequence[np.ndarray]) -> np.ndarray:
         """Cough score of each clip, on its centred 0.96 s window."""
         n = self.frontend.patch_samples
-        return self.predict_patches(np.stack([self.frontend.patches(_window(w, n, None))[0]
+        return self.predict_patches(np.stack([self.frontend.patches(crop_window(w, n, None))[0]
                                               for w in windows]))
 
     def scores(self, audio: np.ndarray, sample_rate_hz: int = SAMPLE_RATE_HZ
@@ -361,14 +356,20 @@ def _forward(layers: Sequence[tuple[np.ndarray, np.ndarray]], z: np.ndarray) -> 
     return h[:, 0].astype(np.float64)
 
 
+def hours_by_source(recordings: Sequence[Recording]) -> dict[str, float]:
+    """Hours of audio per source, in the recordings' order."""
+    hours: dict[str, float] = {}
+    for r in recordings:
+        hours[r.name] = hours.get(r.name, 0.0) + len(r.audio) / SAMPLE_RATE_HZ / 3600
+    return hours
+
+
 def lowest_clean(scored: Sequence[tuple[Recording, np.ndarray, np.ndarray]], window_s: float,
                  target_fa_per_h: float = TARGET_FA_PER_H) -> float:
     """The lowest threshold at which the cough events per hour of every source of
     ``(recording, window scores, window starts)`` stay within ``target_fa_per_h``; never
     below 0.5, so validation can only make a threshold stricter."""
-    hours: dict[str, float] = {}
-    for r, _, _ in scored:
-        hours[r.name] = hours.get(r.name, 0.0) + len(r.audio) / SAMPLE_RATE_HZ / 3600
+    hours = hours_by_source([r for r, _, _ in scored])
     grid = np.unique(np.concatenate([[0.5]] + [s[s > 0.5] for _, s, _ in scored]))
     lo, hi = 0, len(grid)  # events fall as the threshold rises: bisect the grid
     while lo < hi:
@@ -395,13 +396,6 @@ def choose_threshold(model: Any, recordings: Sequence[Recording],
 def _to_logit(p: np.ndarray) -> np.ndarray:
     p = np.clip(np.asarray(p, np.float64), 1e-12, 1 - 1e-12)
     return np.log(p) - np.log1p(-p)
-
-
-def _window(a: np.ndarray, n: int, rng: np.random.Generator | None) -> np.ndarray:
-    if len(a) < n:
-        return np.pad(a, (0, n - len(a)))
-    start = int(rng.integers(0, len(a) - n + 1)) if rng is not None else (len(a) - n) // 2
-    return a[start:start + n]
 
 
 def load_detector(run_dir: str | Path) -> Any:

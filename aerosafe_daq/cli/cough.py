@@ -300,7 +300,9 @@ def _real_coughs(model) -> dict[str, dict]:
 
 
 def _hours(recordings: list) -> float:
-    return sum(len(r.audio) for r in recordings) / 16000 / 3600
+    from ..audio.pretrained import hours_by_source
+
+    return sum(hours_by_source(recordings).values())
 
 
 def _progress(done: int, total: int, text: str) -> None:
