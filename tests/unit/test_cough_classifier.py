@@ -222,3 +222,13 @@ def test_false_alarms_are_counted_per_source_and_hour(trained):
     n = out["noise"]
     assert n["hours"] == pytest.approx(20 / 3600) and n["per_h"] == n["events"] / n["hours"]
     assert n["events"] == 0  # steady noise has no onset, whatever the CNN says
+
+
+def test_crop_window_centres_pads_and_draws_inside_the_clip():
+    a = np.arange(10.0)
+    assert classifier.crop_window(a, 4, None).tolist() == [3.0, 4.0, 5.0, 6.0]  # centred
+    assert classifier.crop_window(a[:2], 4, None).tolist() == [0.0, 1.0, 0.0, 0.0]
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        w = classifier.crop_window(a, 4, rng)
+        assert len(w) == 4 and np.all(np.diff(w) == 1) and 0 <= w[0] <= 6
