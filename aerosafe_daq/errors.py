@@ -37,3 +37,11 @@ class ProtocolError(AerosafeError, ValueError):
     def __init__(self, problems: list[Problem]):
         self.problems = sorted(set(problems))
         super().__init__("\n".join(str(p) for p in self.problems))
+
+
+class ModelError(AerosafeError, ValueError):
+    """Data or a saved model that a model cannot use; the message is one line."""
+
+
+class MissingExtraError(AerosafeError, ImportError):
+    """An optional dependency is not installed; the message names the extra that brings it."""

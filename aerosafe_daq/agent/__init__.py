@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..devices.base import Pose
+from ..datatypes import Pose
 from ..errors import AerosafeError
 
 MAX_LINE_BYTES = 4096

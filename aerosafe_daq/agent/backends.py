@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any, Protocol
 
-from ..devices.base import Pose
+from ..datatypes import Pose
 from ..protocol.testbed import BASE_LAYOUT, HEADINGS, Testbed
 from . import AgentConfigError, CommandError
 

@@ -25,7 +25,8 @@ import numpy as np
 import soundfile as sf
 
 from .. import __version__
-from ..models.base import ModelError, _need_ml
+from ..errors import ModelError
+from ..extras import need
 from .events import DEFAULT_HOP_S, Detection, find_events
 from .frontend import SAMPLE_RATE_HZ, FrontEnd, to_mono_16k
 from .synth import Clip
@@ -42,7 +43,7 @@ Progress = Callable[[int, int, str], None]
 
 def build_net(width: Sequence[int] = (16, 32, 64, 128), hidden: int = 128) -> Any:
     """The VGGish-style network: ``(batch, 1, 96, 64)`` patches in, two logits out."""
-    nn = _need_ml("torch.nn")
+    nn = need("torch.nn", "ml", "the CNN cough model", distribution="torch", error=ModelError)
     layers: list[Any] = []
     channels = 1
     for c in width:
@@ -165,7 +166,7 @@ class CoughDetector:
             progress: Progress | None = None) -> CoughDetector:
         """Learn from labelled clips (their speech and noise clips also feed the mixing)
         and optional extra non-cough audio at 16 kHz (cut into windows)."""
-        torch = _need_ml("torch")
+        torch = need("torch", "ml", "the CNN cough model", error=ModelError)
         if not any(c.is_cough for c in clips) or all(c.is_cough for c in clips):
             raise ModelError("training needs both cough and non-cough clips")
         rng = np.random.default_rng(self.seed)
@@ -232,7 +233,7 @@ class CoughDetector:
     # ---- use --------------------------------------------------------------------------
     def predict_patches(self, patches: np.ndarray) -> np.ndarray:
         """Cough probability of each ``(96, 64)`` log-mel patch."""
-        torch = _need_ml("torch")
+        torch = need("torch", "ml", "the CNN cough model", error=ModelError)
         self._check_fitted()
         if len(patches) == 0:
             return np.zeros(0)
@@ -273,7 +274,7 @@ class CoughDetector:
 
     # ---- run folder -------------------------------------------------------------------
     def save(self, run_dir: Path, *, data: Sequence[str] = ()) -> Path:
-        torch = _need_ml("torch")
+        torch = need("torch", "ml", "the CNN cough model", error=ModelError)
         self._check_fitted()
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -289,7 +290,7 @@ class CoughDetector:
 
     @classmethod
     def load(cls, run_dir: Path) -> CoughDetector:
-        torch = _need_ml("torch")
+        torch = need("torch", "ml", "the CNN cough model", error=ModelError)
         run_dir = Path(run_dir)
         try:
             meta = json.loads((run_dir / MODEL_JSON).read_text())

@@ -26,7 +26,7 @@ import csv
 import re
 from pathlib import Path
 
-from ..models.base import ModelError
+from ..errors import ModelError
 from .synth import CLIPS_CSV, Clip, read_clips
 
 ESC50_COUGH_TARGET = 24

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..models.base import ModelError
+from ..errors import ModelError
 from .classifier import Augmenter, augmentation_pools, crop_window, load_clip
 from .events import DEFAULT_HOP_S, Detection, find_events
 from .frontend import SAMPLE_RATE_HZ, FrontEnd, to_mono_16k

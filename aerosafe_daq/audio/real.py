@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 import soundfile as sf
 
-from ..models.base import ModelError
+from ..errors import ModelError
 from .frontend import to_mono_16k
 
 SAMPLE_RATE_HZ = 16000

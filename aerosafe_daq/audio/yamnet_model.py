@@ -13,7 +13,7 @@ of 48 frames (0.48 s), and the waveform padded with zeros at the end to whole pa
 1,024-dimensional embedding and the 521 class logits.
 
 onnxruntime is part of the ``[cough]`` extra; without it :class:`YAMNet` raises a one-line
-:class:`~aerosafe_daq.models.base.ModelError`.
+:class:`~aerosafe_daq.errors.ModelError`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from ..models.base import ModelError
+from ..errors import ModelError
 from .frontend import FrontEnd
 
 HERE = Path(__file__).resolve().parent / "yamnet"

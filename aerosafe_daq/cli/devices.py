@@ -10,7 +10,8 @@ from typing import Any
 import typer
 from rich.table import Table
 
-from ..devices.base import DeviceInfo, DeviceTimeoutError
+from ..datatypes import DeviceInfo
+from ..devices.base import DeviceTimeoutError
 from ..devices.registry import DeviceContext, context_for, kind_of, open_device, profile_roles
 from ..errors import AerosafeError
 from ..protocol import load_profile, load_testbed

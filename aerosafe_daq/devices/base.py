@@ -16,15 +16,16 @@ protocols only. Rules every driver keeps:
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
-import numpy as np
-
+from ..datatypes import PM_FIELDS, AudioBlock, DeviceInfo, PmSample, Pose, PurifierStatus
 from ..errors import AerosafeError
 
-PM_FIELDS = ("pm1_0", "pm2_5", "pm4_0", "pm10", "nc0_5", "nc1_0", "nc2_5", "nc4_0", "nc10",
-             "typical_size")
+__all__ = [  # the value types are re-exported: drivers written against this module keep working
+    "PM_FIELDS", "Ac", "AudioBlock", "Device", "DeviceBase", "DeviceError", "DeviceInfo",
+    "DeviceNotConnectedError", "DeviceTimeoutError", "Microphone", "Operator", "ParticleSensor",
+    "PmSample", "Pose", "Purifier", "PurifierStatus", "Relay", "Rover",
+]
 
 
 class DeviceError(AerosafeError, RuntimeError):
@@ -49,82 +50,6 @@ class DeviceNotConnectedError(DeviceError, ConnectionError):
 
 class DeviceTimeoutError(DeviceError, TimeoutError):
     """The device did not answer in time."""
-
-
-@dataclass(frozen=True)
-class PmSample:
-    """One SPS30 reading: mass (ug/m3), number (#/cm3), typical size (um)."""
-
-    pm1_0: float
-    pm2_5: float
-    pm4_0: float
-    pm10: float
-    nc0_5: float
-    nc1_0: float
-    nc2_5: float
-    nc4_0: float
-    nc10: float
-    typical_size: float
-    host_ns: int
-    """The host clock's ``monotonic_ns()`` when the reading arrived."""
-    status: int = 0
-    """The sensor's device status register (SPS30: bit 21 fan speed, 5 laser, 4 fan)."""
-
-    @classmethod
-    def from_values(cls, values: dict[str, float] | tuple, host_ns: int,
-                    status: int = 0) -> PmSample:
-        if isinstance(values, dict):
-            return cls(**{k: float(values[k]) for k in PM_FIELDS}, host_ns=host_ns,
-                       status=status)
-        return cls(*(float(v) for v in values), host_ns=host_ns, status=status)
-
-    def values(self) -> dict[str, float]:
-        return {k: getattr(self, k) for k in PM_FIELDS}
-
-
-@dataclass(frozen=True)
-class DeviceInfo:
-    """What ``describe()`` returns: enough to say in a recording which unit this was."""
-
-    driver: str
-    role: str
-    serial: str = ""
-    firmware: str = ""
-    product: str = ""
-    detail: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-@dataclass(frozen=True)
-class Pose:
-    cell: tuple[int, int]
-    heading: str
-    moving: bool = False
-    x_m: float | None = None
-    y_m: float | None = None
-
-
-@dataclass(frozen=True)
-class PurifierStatus:
-    power: bool
-    fan: int | None
-    mode: str = "manual"
-    filter_life: int | None = None
-    """Per cent, as the purifier reports it."""
-
-
-@dataclass(frozen=True)
-class AudioBlock:
-    """A block of interleaved int16 frames, shape ``(frames, channels)``."""
-
-    frames: np.ndarray
-    adc_ns: int
-    """Host monotonic time of the block's first frame at the converter."""
-    first_frame: int
-    """Index of the first frame since the stream started (gaps show as jumps)."""
-    overflow: bool = False
 
 
 class Operator(Protocol):

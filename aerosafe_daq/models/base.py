@@ -19,7 +19,8 @@ from typing import TYPE_CHECKING, Any, ClassVar, Self
 
 import numpy as np
 
-from ..errors import AerosafeError
+from ..errors import ModelError
+from ..extras import need
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -31,9 +32,6 @@ WEIGHTS_NPZ, WEIGHTS_PT, MODEL_JOBLIB = "weights.npz", "weights.pt", "model.jobl
 Progress = Callable[[int, int, str], None]
 """``progress(done, total, text)``: called as training goes."""
 
-
-class ModelError(AerosafeError, ValueError):
-    """Data or a saved model a concentration model cannot use; the message is one line."""
 
 
 class Estimator:
@@ -126,10 +124,11 @@ class Estimator:
             with np.load(run_dir / WEIGHTS_NPZ, allow_pickle=False) as npz:
                 state.update({k: npz[k] for k in npz.files})
         if (run_dir / WEIGHTS_PT).is_file():
-            torch = _need_ml("torch")
+            torch = need("torch", "ml", "this model", error=ModelError)
             state.update(torch.load(run_dir / WEIGHTS_PT, weights_only=True))
         if (run_dir / MODEL_JOBLIB).is_file():
-            joblib = _need_ml("joblib")
+            joblib = need("joblib", "ml", "this model", distribution="scikit-learn",
+                          error=ModelError)
             state.update(joblib.load(run_dir / MODEL_JOBLIB))
         self._load_state(run_dir, state)
 
@@ -246,13 +245,3 @@ def _as_array(value: Any) -> np.ndarray | None:
         return None
     return None if array.dtype == object else array
 
-
-def _need_ml(module: str) -> Any:
-    """Import an ``[ml]``-extra module or say how to install it."""
-    from importlib import import_module
-
-    try:
-        return import_module(module)
-    except ImportError:
-        raise ModelError(f"this model needs {module}, part of the ml extra: pip install "
-                         "'aerosafe-daq[ml]'") from None

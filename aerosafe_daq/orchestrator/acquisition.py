@@ -15,7 +15,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..devices.base import DeviceError, PmSample
+from ..datatypes import PmSample
+from ..devices.base import DeviceError
 
 SAMPLE_PERIOD_S = 1.0
 RETRY_S = 0.01

@@ -41,7 +41,8 @@ from typing import Any
 import numpy as np
 
 from ..clock import SimClock
-from ..devices.base import DeviceError, PmSample
+from ..datatypes import PmSample
+from ..devices.base import DeviceError
 from ..errors import AerosafeError
 from ..protocol.estimate import estimate
 from ..protocol.plan import RELAY_ROLES, Plan, Prompt, Trial, relay_switches

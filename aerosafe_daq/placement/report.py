@@ -93,16 +93,9 @@ def plot_panels(panels: Sequence[tuple[str, Evaluation]], path: str | Path,
                 metrics: Sequence[str] = ("mrt", "exposure")) -> Path:
     """Side-by-side box plots, one column per ``(title, evaluation)`` (the paper's (a), (b)),
     one row per score in ``metrics``."""
-    from ..viz.figures import MissingExtraError
+    from ..viz.figures import pyplot
 
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise MissingExtraError("drawing figures needs matplotlib: "
-                                "pip install 'aerosafe-daq[plot]'") from None
+    plt = pyplot()
     fig, axes = plt.subplots(len(metrics), len(panels),
                              figsize=(4.6 * len(panels), 4.2 * len(metrics)), dpi=120,
                              squeeze=False)

@@ -16,7 +16,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..devices.base import PM_FIELDS
+from ..datatypes import PM_FIELDS
 
 MCAP_NAME, SESSION_NAME = "recording.mcap", "session.json"
 PM_NAME, EVENTS_NAME, TRIALS_NAME = "pm.parquet", "events.parquet", "trials.parquet"

@@ -20,7 +20,7 @@ from typing import Any
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
-from ..devices.base import PM_FIELDS
+from ..datatypes import PM_FIELDS
 from ..errors import AerosafeError
 from .audio import AudioExportError, export_audio, trial_of
 from .export import (

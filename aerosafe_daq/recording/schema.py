@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ..devices.base import PM_FIELDS, AudioBlock, Pose
+from ..datatypes import PM_FIELDS, AudioBlock, Pose
 
 AUDIO_ENCODING = "x-aerosafe-pcm"
 """Message encoding of ``/audio/<mic>``: u32 LE header length, JSON header, int16 LE PCM."""

@@ -33,7 +33,7 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from ..clock import Clock, RealClock
-from ..devices.base import PM_FIELDS, AudioBlock, PmSample, Pose
+from ..datatypes import PM_FIELDS, AudioBlock, PmSample, Pose
 from ..errors import AerosafeError
 from .audio import TrialAudio
 from .export import (

@@ -30,7 +30,8 @@ from dataclasses import asdict, is_dataclass
 from typing import Any
 
 from ..clock import RealClock
-from ..devices.base import DeviceError, PmSample
+from ..datatypes import PmSample
+from ..devices.base import DeviceError
 from ..devices.registry import kind_of
 from ..orchestrator.acquisition import Acquisition
 from . import wire

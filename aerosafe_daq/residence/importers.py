@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..devices.base import PM_FIELDS
+from ..datatypes import PM_FIELDS
 from ..errors import AerosafeError
 from ..recording.export import PM_TABLE
 from ..recording.reader import Session, SessionError

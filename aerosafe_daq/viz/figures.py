@@ -6,28 +6,22 @@ from pathlib import Path
 
 import pandas as pd
 
-from ..errors import AerosafeError
+from ..errors import MissingExtraError
+from ..extras import need
+
+__all__ = ["MissingExtraError", "pyplot", "plot_calibration", "plot_trial"]
 
 
-class MissingExtraError(AerosafeError, ImportError):
-    """An optional dependency is not installed; the message says which extra brings it."""
-
-
-def _pyplot():
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise MissingExtraError("drawing figures needs matplotlib: "
-                                "pip install 'aerosafe-daq[plot]'") from None
-    return plt
+def pyplot():
+    """matplotlib.pyplot on the Agg backend, or a one-line error naming the plot extra."""
+    matplotlib = need("matplotlib", "plot", "drawing figures")
+    matplotlib.use("Agg")
+    return need("matplotlib.pyplot", "plot", "drawing figures")
 
 
 def plot_trial(frame: pd.DataFrame, path: Path, field: str = "pm2_5", title: str = "") -> None:
     """Every sensor's ``field`` against time from the cough, and the room mean, to a PNG."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(9, 5), dpi=110)
     for sensor, rows in frame.groupby("sensor"):
         ax.plot(rows["t"], rows[field], lw=1.0, label=sensor)
@@ -53,7 +47,7 @@ def plot_calibration(curves: list, path: Path, *, max_cases: int = 6) -> None:
     ``before`` and ``after`` the predictions (sensors, seconds)."""
     import numpy as np
 
-    plt = _pyplot()
+    plt = pyplot()
     shown = curves[:max_cases]
     cols = min(3, max(1, len(shown)))
     rows = max(1, -(-len(shown) // cols))

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from ..devices.base import PM_FIELDS
+from ..datatypes import PM_FIELDS
 from ..protocol.testbed import Testbed
 from ..recording import Message
 from . import rerun_scene as scene

@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from ..protocol.testbed import Testbed
-from .figures import _pyplot
+from .figures import pyplot
 from .rerun_scene import AGENT_COLORS, SENSOR_COLORS
 from .residence import fmt_number
 from .tracks import HEADING_VECTORS
@@ -63,7 +63,7 @@ def write_overview(meta: dict[str, Any], trials: pd.DataFrame, pm: pd.DataFrame,
 # ---- figures --------------------------------------------------------------------------------
 def plot_layout(testbed: Testbed, path: Path) -> Path:
     """The testbed seen from above, north up, to a PNG."""
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.patches import Rectangle
 
     x, y, _ = testbed.room.size_m
@@ -142,7 +142,7 @@ def _draw_agents(ax, testbed: Testbed) -> None:
 def plot_trial_curves(pm: pd.DataFrame, trials: pd.DataFrame, path: Path, *,
                       size: str = "pm2_5") -> Path:
     """One panel per trial: each sensor's ``size`` and the room mean against ``t``."""
-    plt = _pyplot()
+    plt = pyplot()
     rows = pm.dropna(subset=["t"])
     numbers = sorted(rows["trial"].unique())
     fig, axes = _panels(plt, len(numbers), height=2.6)
@@ -177,7 +177,7 @@ def plot_trial_curves(pm: pd.DataFrame, trials: pd.DataFrame, path: Path, *,
 def plot_residence_maps(result: pd.DataFrame, trials: pd.DataFrame, testbed: Testbed,
                         path: Path) -> Path:
     """One 3 x 3 map of MRT (s) by cell per trial, north up, on one colour scale."""
-    plt = _pyplot()
+    plt = pyplot()
     numbers = sorted(result["trial"].unique())
     fig, axes = _panels(plt, len(numbers), height=2.9, width=3.0)
     cell_of = {s.id: tuple(s.cell) for s in testbed.sensors}

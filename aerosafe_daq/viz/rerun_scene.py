@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ..devices.base import PM_FIELDS, Pose
+from ..datatypes import PM_FIELDS, Pose
 from ..protocol.testbed import Testbed
 from ..recording.schema import pose_message
 from . import tracks

@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 from mcap.reader import make_reader
 
-from ..devices.base import PM_FIELDS
+from ..datatypes import PM_FIELDS
 from ..errors import AerosafeError
 from ..recording import Session
 from ..recording.export import MCAP_NAME

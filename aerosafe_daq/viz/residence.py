@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from .figures import _pyplot
+from .figures import pyplot
 
 COLUMNS = (("baseline", "baseline ug/m3", 1), ("peak", "peak ug/m3", 0),
            ("t_peak_s", "t peak s", 0), ("mrt_s", "MRT s", 0), ("t_mean_s", "t mean s", 0),
@@ -25,7 +25,7 @@ def write_report(pm: pd.DataFrame, result: pd.DataFrame, folder: Path, *,
                  size: str = "pm2_5", delta_sd: float = 3.0,
                  delta_floor: float = 1.0) -> list[Path]:
     """The figures (``trial-NNNN.png``) then ``report.md``; returns their paths."""
-    plt = _pyplot()
+    plt = pyplot()
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for trial, rows in pm.dropna(subset=["t"]).groupby("trial", sort=True):

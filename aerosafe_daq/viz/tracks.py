@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..devices.base import PM_FIELDS
+from ..datatypes import PM_FIELDS
 from ..protocol.testbed import Testbed
 
 FIELD_LABELS = {"pm1_0": "PM1.0 ug/m3", "pm2_5": "PM2.5 ug/m3", "pm4_0": "PM4.0 ug/m3",

@@ -14,7 +14,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 from ...clock import Clock, RealClock
-from ...devices.base import PM_FIELDS
+from ...datatypes import PM_FIELDS
 from ...errors import AerosafeError
 
 Values = tuple[float, ...]
