@@ -14,9 +14,10 @@ from .export import (
 )
 from .reader import Dataset, JsonDecoderFactory, Message, Session, SessionError
 from .salvage import RecoverySummary, SalvageError, recover
-from .schema import AUDIO_ENCODING, decode_audio, encode_audio
+from .schema import LEGACY_AUDIO_ENCODING, decode_audio, decode_message, encode_audio
 from .writer import Recorder, RecordingError
 
-__all__ = ["AUDIO_ENCODING", "SESSION_KEYS", "Dataset", "JsonDecoderFactory", "Message",
-           "Recorder", "RecordingError", "RecoverySummary", "SalvageError", "Session",
-           "SessionError", "decode_audio", "encode_audio", "recover", "scrub_secrets"]
+__all__ = ["LEGACY_AUDIO_ENCODING", "SESSION_KEYS", "Dataset", "JsonDecoderFactory",
+           "Message", "Recorder", "RecordingError", "RecoverySummary", "SalvageError",
+           "Session", "SessionError", "decode_audio", "decode_message", "encode_audio",
+           "recover", "scrub_secrets"]

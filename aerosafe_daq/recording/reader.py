@@ -1,8 +1,10 @@
 """Read sessions back: ``Session(path)`` for one folder, ``Dataset(paths)`` for several.
 
 Frames come from the Parquet tables (``pm``, ``events``, ``trials``) and ``session.json``
-(``meta``); :meth:`Session.messages` decodes the MCAP itself (JSON topics to dicts, audio to
-a header dict with ``frames``). Models read trials from a Dataset, never the MCAP.
+(``meta``); :meth:`Session.messages` decodes the MCAP itself by each channel's schema name,
+this layout's and the older one alike (:func:`.schema.decode_message`: JSON topics to dicts,
+events with their ``source``/``kind``/``value``/``trial``, audio to a dict with ``frames``).
+Models read trials from a Dataset, never the MCAP.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from .export import (
     TRIALS_NAME,
     TRIALS_TABLE,
 )
-from .schema import AUDIO_ENCODING, decode_audio
+from .schema import LEGACY_AUDIO_ENCODING, MESSAGE_ENCODING, decode_message
 
 
 class SessionError(AerosafeError, OSError):
@@ -38,21 +40,22 @@ class SessionError(AerosafeError, OSError):
 
 
 class JsonDecoderFactory(DecoderFactory):
-    """mcap decoder for ``json`` channels (mcap ships none) and our audio encoding."""
+    """mcap decoder for ``json`` channels (mcap ships none) and the old audio encoding, by
+    the channel's schema name (:func:`.schema.decode_message`)."""
 
     def decoder_for(self, message_encoding: str,
                     schema: Schema | None) -> Callable[[bytes], Any] | None:
-        if message_encoding == "json":
-            return json.loads
-        if message_encoding == AUDIO_ENCODING:
-            return decode_audio
-        return None
+        if message_encoding not in (MESSAGE_ENCODING, LEGACY_AUDIO_ENCODING):
+            return None
+        name = schema.name if schema is not None else None
+        return lambda data: decode_message(name, message_encoding, data)
 
 
 @dataclass(frozen=True)
 class Message:
-    """One decoded MCAP message. Times are ns: ``log_time`` session epoch, ``publish_time``
-    the source's own stamp."""
+    """One decoded MCAP message. Times are UTC epoch ns: ``log_time`` the source's stamp on
+    the session's epoch, ``publish_time`` the same or a remote node's own stamp (older
+    recordings: the host monotonic stamp)."""
 
     topic: str
     log_time: int

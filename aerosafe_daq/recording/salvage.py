@@ -3,8 +3,11 @@
 A killed recorder leaves the MCAP without its summary, so ``make_reader`` cannot open it. It
 is read linearly (``NonSeekingReader``) up to the tear: every complete chunk comes back, the
 partial one at the tear cannot (the writer flushes every ``flush_interval_s``, so that is at
-most the last flush interval). Those messages are re-written into a new, indexed MCAP, the
-original is kept as ``recording.mcap.torn``, and the Parquet tables are rebuilt from it.
+most the last flush interval). Those messages are re-written, as they were (their schemas,
+old or new, and times), into a new, indexed MCAP with session.json as its ``session``
+metadata record; the original is kept as ``recording.mcap.torn``, and the Parquet tables are
+rebuilt from it. Messages are read by their channel's schema name (:mod:`.schema`), so a
+recording in the older layout recovers as well.
 """
 
 from __future__ import annotations
@@ -33,6 +36,13 @@ from .export import (
     iso_utc,
     write_json_atomic,
     write_table_atomic,
+)
+from .schema import (
+    METADATA_NAME,
+    PROFILE,
+    MessageDecodeError,
+    decode_message,
+    session_metadata,
 )
 from .tables import PARTS_DIR
 
@@ -102,17 +112,19 @@ class Rows:
         self.events: list[tuple] = []
         self.skipped = 0
 
-    def add(self, topic: str, log_ns: int, data: bytes) -> None:
+    def add(self, topic: str, log_ns: int, data: bytes, schema_name: str | None = None,
+            message_encoding: str = "json") -> None:
+        """Keep the row of one message, decoded by its channel's schema name and encoding."""
         try:
             if topic.startswith("/pm/"):
-                body = json.loads(data)
+                body = decode_message(schema_name, message_encoding, data)
                 values = tuple(float(body[k]) for k in PM_FIELDS)
                 self.pm.append((topic[len("/pm/"):], body.get("trial"), log_ns, values))
             elif topic == "/events":
-                body = json.loads(data)
+                body = decode_message(schema_name, message_encoding, data)
                 self.events.append((log_ns, body.get("trial"), body["source"], body["kind"],
                                     body.get("value")))
-        except (ValueError, KeyError, TypeError):
+        except (MessageDecodeError, ValueError, KeyError, TypeError, AttributeError):
             self.skipped += 1
 
 
@@ -138,9 +150,10 @@ def recover(session_dir: str | Path) -> RecoverySummary:
     summary = RecoverySummary(path=path)
     rows = Rows()
     if _finished(path):
-        for _schema, channel, msg in _linear(path, summary):
+        for schema, channel, msg in _linear(path, summary):
             _count(summary, channel.topic, msg.log_time)
-            rows.add(channel.topic, msg.log_time, msg.data)
+            rows.add(channel.topic, msg.log_time, msg.data, _name(schema),
+                     channel.message_encoding)
     else:
         _rewrite(path, summary, rows)
     summary.skipped = rows.skipped
@@ -180,11 +193,13 @@ def previous_recording(session_dir: str | Path) -> Path | None:
     return prev
 
 
-def messages_of(path: Path) -> Iterator[tuple[str, int, int, bytes]]:
-    """``(topic, log_time, publish_time, data)`` of every message of a finished MCAP."""
+def messages_of(path: Path) -> Iterator[tuple[str | None, str, str, int, int, bytes]]:
+    """``(schema name, message encoding, topic, log_time, publish_time, data)`` of every
+    message of a finished MCAP, in file order."""
     summary = RecoverySummary(path=path)
-    for _schema, channel, msg in _linear(path, summary):
-        yield channel.topic, msg.log_time, msg.publish_time, msg.data
+    for schema, channel, msg in _linear(path, summary):
+        yield (_name(schema), channel.message_encoding, channel.topic, msg.log_time,
+               msg.publish_time, msg.data)
     if summary.tear:
         raise SalvageError(f"{path}: unreadable past byte {summary.bytes_read} "
                            f"({summary.tear})")
@@ -227,7 +242,7 @@ def _rewrite(path: Path, summary: RecoverySummary, rows: Rows) -> None:
     try:
         with open(tmp, "wb") as out:
             writer = Writer(out, compression=CompressionType.LZ4)
-            writer.start(profile="", library="aerosafe_daq recover")
+            writer.start(profile=_profile(path), library="aerosafe_daq recover")
             for schema, channel, msg in _linear(path, summary):
                 key = (channel.topic, msg.sequence, msg.log_time)
                 if key in seen:  # a record read twice must not become two samples
@@ -246,7 +261,11 @@ def _rewrite(path: Path, summary: RecoverySummary, rows: Rows) -> None:
                                    publish_time=msg.publish_time, sequence=msg.sequence,
                                    data=msg.data)
                 _count(summary, channel.topic, msg.log_time)
-                rows.add(channel.topic, msg.log_time, msg.data)
+                rows.add(channel.topic, msg.log_time, msg.data, _name(schema),
+                         channel.message_encoding)
+            meta = _session_json(path.parent)
+            if meta is not None:
+                writer.add_metadata(METADATA_NAME, session_metadata(meta))
             writer.finish()
             out.flush()
             os.fsync(out.fileno())
@@ -255,6 +274,27 @@ def _rewrite(path: Path, summary: RecoverySummary, rows: Rows) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _name(schema: Any) -> str | None:
+    return schema.name if schema is not None else None
+
+
+def _profile(path: Path) -> str:
+    """The torn file's header profile (an older recording's is ``""``), else ours."""
+    try:
+        with open(path, "rb") as f:
+            return make_reader(f).get_header().profile
+    except Exception:
+        return PROFILE
+
+
+def _session_json(folder: Path) -> dict[str, Any] | None:
+    try:
+        meta = json.loads((folder / SESSION_NAME).read_text())
+    except (OSError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) else None
 
 
 def _session_id(folder: Path) -> str:

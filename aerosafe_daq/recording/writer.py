@@ -7,13 +7,18 @@ writer thread records each run of drops as a ``recorder``/``dropped`` event). Th
 owns the ``mcap.Writer``, flushes it every ``flush_interval_s`` of wall time (so a SIGKILL loses
 at most that, plus what was still queued) and keeps the rows the Parquet tables are built from.
 
-Topics and message layouts are in :mod:`.schema`. The whole file is lz4-compressed: mcap
-compresses per file, and zstd gains nothing on PCM. ``log_time`` is session epoch ns (one
-wall/monotonic anchor taken at start); ``publish_time`` is the source's own stamp (host
-``monotonic_ns``, or a device time if given). At each trial's end the writer thread hands the
-trial's rows to :class:`~.tables.SessionTables` and its audio file to
+Topics and message layouts (Foxglove's well-known schemas where one fits) are in
+:mod:`.schema`. The whole file is lz4-compressed: mcap compresses per file, and zstd gains
+nothing on PCM. Both times are UTC epoch ns, mapped from the host ``monotonic_ns`` by one
+wall/monotonic anchor taken at start: ``log_time`` is the source's stamp (the host stamp of
+a reading, event or pose, the converter time of an audio block), ``publish_time`` the same
+or, for a remote reading, the node's own stamp less its clock offset; the monotonic stamps
+stay in the messages (``host_ns``, ``adc_ns``). At :meth:`~Recorder.finish` session.json goes
+into the MCAP as its ``session`` metadata record. At each trial's end the writer thread hands
+the trial's rows to :class:`~.tables.SessionTables` and its audio file to
 :class:`~.audio.TrialAudio`. ``resume=True`` continues a session: its earlier recording is
-copied into the new ``recording.mcap`` first, so a session always has one.
+copied into the new ``recording.mcap`` first (an older layout's events and audio rewritten in
+this one), so a session always has one.
 
 :meth:`Recorder.subscribe` hands every message to a callback as it is written (a live viewer),
 decoded as :meth:`Session.messages <.reader.Session.messages>` would return it.
@@ -46,7 +51,21 @@ from .export import (
 )
 from .reader import Message
 from .salvage import Rows, messages_of, previous_recording
-from .schema import AUDIO_ENCODING, SCHEMAS, decode_audio, encode_audio, pose_message
+from .schema import (
+    EPOCH_FLOOR_NS,
+    MESSAGE_ENCODING,
+    METADATA_NAME,
+    PROFILE,
+    SCHEMA_ENCODING,
+    SCHEMAS,
+    decode_audio,
+    encode_audio,
+    event_message,
+    pose_message,
+    session_metadata,
+    to_json,
+    upgrade,
+)
 from .tables import SessionTables
 
 _STOP = object()
@@ -116,7 +135,7 @@ class Recorder:
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed by the writer thread
         self._mcap = Writer(self._file, chunk_size=chunk_size_bytes,
                             compression=CompressionType.LZ4)
-        self._mcap.start(profile="", library="aerosafe_daq")
+        self._mcap.start(profile=PROFILE, library="aerosafe_daq")
         self._audio = TrialAudio(self.dir)
         self._tables = SessionTables(self.dir, self.session_id)
         self._schemas: dict[str, int] = {}
@@ -139,12 +158,15 @@ class Recorder:
     def _carry_over(self, previous: Path) -> None:
         """Copy a resumed session's earlier recording into the new file, then drop it."""
         rows = Rows()
-        for topic, log_ns, publish_ns, data in messages_of(previous):
+        for schema, encoding, topic, log_ns, publish_ns, data in messages_of(previous):
             kind = _kind_of(topic)
             if kind is None:
                 continue  # not a topic this recorder writes
+            data = upgrade(schema, encoding, data, log_ns)
+            if publish_ns < EPOCH_FLOOR_NS:  # an older recording's monotonic stamp
+                publish_ns = log_ns
             self._add(kind, topic, log_ns, publish_ns, data)
-            rows.add(topic, log_ns, data)
+            rows.add(topic, log_ns, data, SCHEMAS[kind]["title"])
         self._event_rows = rows.events
         self._pm_ended = finished_trial_rows(rows.pm, rows.events)  # the rest run again
         self._order = [r[1] for r in sorted(rows.events, key=lambda r: r[0])
@@ -182,8 +204,8 @@ class Recorder:
 
     def audio(self, mic: str, block: AudioBlock, samplerate: int) -> bool:
         """Queue one audio block (copied now, so the caller may reuse its buffer)."""
-        return self._offer(("audio", mic, encode_audio(block, samplerate), block.adc_ns,
-                            samplerate, self._trial))
+        data = encode_audio(block, samplerate, epoch_ns=self.epoch_ns(block.adc_ns))
+        return self._offer(("audio", mic, data, block.adc_ns, samplerate, self._trial))
 
     def event(self, source: str, kind: str, value: Any = None, *, trial: int | None = None,
               host_ns: int | None = None) -> bool:
@@ -269,7 +291,8 @@ class Recorder:
         write_json_atomic(self.meta, self.dir / SESSION_NAME)
 
     def finish(self) -> None:
-        """Drain the queue, finish the MCAP (summary and index), write tables and session.json."""
+        """Drain the queue, write tables, finish the MCAP (session.json as its ``session``
+        metadata, summary and index) and write session.json."""
         if self._finished:
             return
         try:
@@ -286,9 +309,14 @@ class Recorder:
                            self._event_rows, open_status="unfinished")
         self._tables.close()
         end = self.now_ns()
-        self.update_meta(end=iso_utc(end), end_ns=end, order=list(self._order),
-                         recording={"messages": self.written, "dropped": self._dropped,
-                                    "errors": self.errors, "last_error": self.last_error})
+        self.meta = session_meta(self.session_id, {
+            **self.meta, "end": iso_utc(end), "end_ns": end, "order": list(self._order),
+            "recording": {"messages": self.written, "dropped": self._dropped,
+                          "errors": self.errors, "last_error": self.last_error}})
+        self._safe(lambda: self._mcap.add_metadata(METADATA_NAME, session_metadata(self.meta)))
+        self._safe(self._mcap.finish)
+        self._safe(self._file.close)
+        write_json_atomic(self.meta, self.dir / SESSION_NAME)
 
     def __enter__(self) -> Recorder:
         return self
@@ -328,8 +356,7 @@ class Recorder:
                 next_flush = time.monotonic() + self.flush_interval_s
         self._safe(self._note_drops)
         self._safe(self._audio.close)
-        self._safe(self._mcap.finish)
-        self._safe(self._file.close)
+        self._safe(self._mcap.flush)  # finish() ends the file once it has the final meta
         self.cpu_s = time.thread_time()
 
     def _safe(self, fn) -> None:
@@ -350,7 +377,9 @@ class Recorder:
                          "clock_offset_ns": int(getattr(s, "offset_ns", 0)),
                          "node": getattr(s, "node", "")}
             log = self.epoch_ns(s.host_ns)
-            self._add("pm", f"/pm/{sensor}", log, device_ns or s.host_ns, _json(body), body)
+            publish = log if device_ns is None else self.epoch_ns(
+                int(device_ns) - int(getattr(s, "offset_ns", 0)))  # the node's own stamp
+            self._add("pm", f"/pm/{sensor}", log, publish, to_json(body), body)
             if trial is not None:
                 self._pm_open.setdefault(trial, []).append(
                     (sensor, trial, log, tuple(float(body[k]) for k in PM_FIELDS)))
@@ -365,8 +394,10 @@ class Recorder:
                 self._audio.end_trial(trial)
         elif kind == "audio":
             _, mic, data, adc_ns, samplerate, trial = item
-            decoded = decode_audio(data) if trial is not None or self._subscribers else None
-            self._add("audio", f"/audio/{mic}", self.epoch_ns(adc_ns), adc_ns, data, decoded)
+            decoded = (decode_audio(data, MESSAGE_ENCODING)
+                       if trial is not None or self._subscribers else None)
+            log = self.epoch_ns(adc_ns)
+            self._add("audio", f"/audio/{mic}", log, log, data, decoded)
             if trial is not None:
                 self._audio.write(mic, trial, decoded["frames"], samplerate)
 
@@ -374,7 +405,7 @@ class Recorder:
             _, agent, p, host_ns = item
             log = self.epoch_ns(host_ns)
             message = pose_message(p, log, host_ns)
-            self._add("pose", f"/pose/{agent}", log, host_ns, _json(message), message)
+            self._add("pose", f"/pose/{agent}", log, log, to_json(message), message)
         elif kind == "export":
             snap = item[1]
             try:
@@ -387,10 +418,9 @@ class Recorder:
 
     def _write_event(self, source: str, kind: str, value: Any, trial: int | None,
                      host_ns: int) -> None:
-        body = {"source": source, "kind": kind, "value": value, "trial": trial,
-                "host_ns": int(host_ns)}
         log = self.epoch_ns(host_ns)
-        self._add("events", "/events", log, host_ns, _json(body), body)
+        body = event_message(source, kind, value, trial, host_ns, log)
+        self._add("events", "/events", log, log, to_json(body), body)
         self._event_rows.append((log, trial, source, kind, value))
 
     def _note_drops(self) -> None:
@@ -425,9 +455,8 @@ class Recorder:
     def _register(self, schema: str, topic: str) -> int:
         if schema not in self._schemas:
             self._schemas[schema] = self._mcap.register_schema(
-                SCHEMAS[schema]["title"], "jsonschema", _json(SCHEMAS[schema]))
-        encoding = AUDIO_ENCODING if schema == "audio" else "json"
-        channel = self._mcap.register_channel(topic, encoding, self._schemas[schema])
+                SCHEMAS[schema]["title"], SCHEMA_ENCODING, to_json(SCHEMAS[schema]))
+        channel = self._mcap.register_channel(topic, MESSAGE_ENCODING, self._schemas[schema])
         self._channels[topic] = channel
         self._sequence[channel] = 0
         return channel
@@ -439,6 +468,3 @@ def _kind_of(topic: str) -> str | None:
             return kind
     return "events" if topic == "/events" else None
 
-
-def _json(obj: Any) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), default=str).encode()

@@ -13,7 +13,6 @@ PM is ug/m3 (mass), #/cm3 (number) and um (typical size), as in ``pm.parquet``.
 from __future__ import annotations
 
 import copy
-import json
 import math
 import warnings
 from dataclasses import dataclass
@@ -24,6 +23,8 @@ import pandas as pd
 
 from ..datatypes import PM_FIELDS
 from ..protocol.testbed import Testbed
+from ..recording.schema import LOG_LEVELS, event_level, event_text, parse_value
+from ..recording.schema import trial_summary as trial_summary  # the viewer reads it here
 
 FIELD_LABELS = {"pm1_0": "PM1.0 ug/m3", "pm2_5": "PM2.5 ug/m3", "pm4_0": "PM4.0 ug/m3",
                 "pm10": "PM10 ug/m3", "nc0_5": "NC0.5 #/cm3", "nc1_0": "NC1.0 #/cm3",
@@ -46,8 +47,10 @@ LANES = ("cougher.fog", "cougher.compressor", "purifier.fan", "ac", "cougher.rov
          "purifier.rover")
 """The actuator timelines, one lane each, under ``/actuators/<lane>``."""
 
-_WARN_KINDS = {"interlock", "paused", "aborted", "skipped", "interrupted", "settle timeout",
-               "dropped", "back"}
+RERUN_LEVELS = {LOG_LEVELS["DEBUG"]: "DEBUG", LOG_LEVELS["INFO"]: "INFO",
+                LOG_LEVELS["WARNING"]: "WARN", LOG_LEVELS["ERROR"]: "ERROR",
+                LOG_LEVELS["FATAL"]: "CRITICAL"}
+"""Rerun's TextLog level of each foxglove.LogLevel."""
 
 
 def pm_color(pm2_5: np.ndarray | float) -> np.ndarray:
@@ -130,16 +133,6 @@ def pm_values(rows: pd.DataFrame) -> np.ndarray:
     return rows[list(PM_FIELDS)].to_numpy(dtype=float)
 
 
-def parse_value(value: Any) -> Any:
-    """An event's ``value`` as recorded: ``events.parquet`` keeps JSON text, the MCAP a value."""
-    if isinstance(value, str):
-        try:
-            return json.loads(value)
-        except ValueError:
-            return value
-    return value
-
-
 def actuator_state(source: str, kind: str, value: Any) -> tuple[str, str] | None:
     """The (lane, state) an event puts an actuator in, or ``None`` if it changes none.
 
@@ -164,42 +157,11 @@ def actuator_state(source: str, kind: str, value: Any) -> tuple[str, str] | None
 
 
 def event_line(source: str, kind: str, value: Any, trial: int | None) -> tuple[str, str]:
-    """(text, level) of one event for the log: ``ERROR`` for device errors, ``WARN`` for
+    """(text, level) of one event for the log: the line and level its ``/events`` message (a
+    foxglove.Log) has, the level as Rerun names it: ``ERROR`` for device errors, ``WARN`` for
     interlocks, pauses and trials that did not end done, ``INFO`` otherwise."""
-    value = parse_value(value)
-    if kind == "trial_start" and isinstance(value, dict):
-        detail = trial_summary(value)
-    elif kind == "trial_end" and isinstance(value, dict):
-        note = (value.get("conditions") or {}).get("note")
-        detail = str(value.get("status", "")) + (f" ({note})" if note else "")
-    elif kind == "cough" and isinstance(value, dict):
-        detail = f"valve open, cough {value.get('number', 1)}"
-    elif isinstance(value, dict):
-        detail = str(value["detail"]) if "detail" in value else json.dumps(value)
-    else:
-        detail = "" if value is None else str(value)
-    prefix = "" if trial is None or (isinstance(trial, float) and math.isnan(trial)) \
-        else f"trial {int(trial)} | "
-    text = f"{prefix}{source} {kind}" + (f": {detail}" if detail else "")
-    status = value.get("status") if kind == "trial_end" and isinstance(value, dict) else None
-    if kind == "error":
-        level = "ERROR"
-    elif kind in _WARN_KINDS or (status is not None and status != "done"):
-        level = "WARN"
-    else:
-        level = "INFO"
-    return text, level
-
-
-def trial_summary(trial: dict[str, Any]) -> str:
-    """One line of a trial's conditions (its ``trial_start`` value)."""
-    ac = trial.get("ac") or {}
-    purifier = trial.get("purifier") or {}
-    ac_text = f"{ac.get('fan')}@{ac.get('location')}" if ac.get("power") else "off"
-    purifier_text = (f"{list(purifier.get('cell') or [])} fan {purifier.get('fan')}"
-                     if purifier.get("power") else "off")
-    return (f"cough at {list(trial.get('cough_cell') or [])} {trial.get('orientation')}, "
-            f"AC {ac_text}, purifier {purifier_text}, layout {trial.get('layout', 'base')}")
+    level = event_level(kind, value)
+    return event_text(source, kind, value, trial), RERUN_LEVELS.get(level, "INFO")
 
 
 def audio_level_db(frames: np.ndarray) -> float:

@@ -68,8 +68,11 @@ def lab_hosts(tmp_path, broker):
                         for role in ("rover", "fog", "compressor")},
             "ac": {"driver": "sim"}})
         args = ("--testbed", str(TESTBED), "--grace", str(GRACE_S))
-        nodes = {"pi-sensors": NodeProcess("pi-sensors", pi_sensors, broker.url, *args),
-                 "pi-cougher": NodeProcess("pi-cougher", pi_cougher, broker.url, *args)}
+        # both nodes run as the light node install would: no pandas, pyarrow, scipy, torch
+        nodes = {"pi-sensors": NodeProcess("pi-sensors", pi_sensors, broker.url, *args,
+                                           light=True),
+                 "pi-cougher": NodeProcess("pi-cougher", pi_cougher, broker.url, *args,
+                                           light=True)}
         try:
             for node in nodes.values():
                 node.start()
@@ -124,7 +127,7 @@ def test_a_run_through_two_nodes_samples_each_remote_sensor_at_1_hz_and_switches
     remote = list(session.messages(f"/pm/{SENSORS[0]}"))
     assert remote and all(m.data["node"] == "pi-sensors" for m in remote)
     for m in remote:
-        assert m.publish_time == m.data["node_ns"]
+        assert m.publish_time == m.log_time  # the node's stamp less its offset, on the epoch
         assert m.data["host_ns"] == m.data["node_ns"] - m.data["clock_offset_ns"]
     local = next(iter(session.messages("/pm/pm-00")))
     assert "node_ns" not in local.data

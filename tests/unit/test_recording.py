@@ -201,7 +201,8 @@ def test_audio_blocks_round_trip_bit_exact(tmp_path, clock):
         assert msg.data["frames"].dtype == np.int16
         assert np.array_equal(msg.data["frames"], frames)
         assert (msg.data["first_frame"], msg.data["overflow"]) == (k * 1024, k == 3)
-        assert msg.data["samplerate"] == 16000 and msg.publish_time == msg.data["adc_ns"]
+        assert msg.data["samplerate"] == 16000
+        assert msg.publish_time == clock.epoch_ns + msg.data["adc_ns"] == msg.log_time
     mono = next(Session(tmp_path / "s").messages("/audio/mono")).data["frames"]
     assert mono.shape == (1024, 1) and np.array_equal(mono[:, 0], blocks[1][:, 0])
     with open(tmp_path / "s" / "recording.mcap", "rb") as f:
@@ -240,14 +241,16 @@ def test_events_and_poses_round_trip(tmp_path, clock):
     assert times == sorted(times) and s.events.time.is_monotonic_increasing
 
 
-def test_log_time_is_session_epoch_and_publish_time_the_source_stamp(tmp_path, clock):
+def test_log_and_publish_time_are_epoch_and_the_monotonic_stamp_stays_in_the_message(
+        tmp_path, clock):
     with Recorder(tmp_path / "s", clock=clock) as rec:
-        rec.pm("pm-00", sample(0, clock), device_ns=42)
+        rec.pm("pm-00", sample(0, clock), device_ns=42)  # a device stamp on the session clock
         rec.pm("pm-01", sample(0, clock))
     s = Session(tmp_path / "s")
     a, b = next(s.messages("/pm/pm-00")), next(s.messages("/pm/pm-01"))
-    assert a.log_time == clock.epoch_ns + 10**9 and a.publish_time == 42
-    assert b.publish_time == 10**9 and b.data["host_ns"] == 10**9
+    # the clock's epoch is 1_700_000_000 s at monotonic 0; the samples were taken at 1 s
+    assert a.log_time == 1_700_000_001 * 10**9 and a.publish_time == 1_700_000_000 * 10**9 + 42
+    assert b.publish_time == b.log_time == 1_700_000_001 * 10**9 and b.data["host_ns"] == 10**9
 
 
 def test_session_and_dataset_readers(tmp_path, clock):

@@ -124,7 +124,7 @@ def test_the_recorder_hands_each_written_message_to_a_subscriber_and_drops_one_t
     assert [m.topic for m in seen] == ["/pm/pm-00", "/events", "/pose/cougher", "/audio/array"]
     assert seen[0].data["pm2_5"] == 1.0 and seen[1].data["kind"] == "ack"
     assert seen[2].data["cell"] == [1, 1] and seen[3].data["frames"].shape == (160, 4)
-    assert seen[0].log_time == recorder.epoch_ns(seen[0].publish_time)
+    assert seen[0].log_time == seen[0].publish_time == recorder.epoch_ns(seen[0].data["host_ns"])
     assert len(calls) == 1  # called once, then no more
     assert recorder.stats["errors"] == 1 and "viewer gone" in recorder.stats["last_error"]
 
