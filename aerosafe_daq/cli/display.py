@@ -1,5 +1,9 @@
 """The live display of ``aerosafe run``: trial i of N, phase and countdown, PM2.5 per sensor, ETA.
 
+The ETA is the engine's (the plan left at the pace measured so far, see
+:mod:`aerosafe_daq.orchestrator.status`); on the simulated clock it is virtual time, and says
+so. Once the run has ended (done, stopped, interrupted) there is no ETA.
+
 :class:`LiveDisplay` polls a :class:`~aerosafe_daq.orchestrator.status.RunStatus` from its own
 thread at ``refresh_hz`` of wall time, whatever the engine's clock. On a terminal it draws
 :func:`render` in a rich ``Live`` panel; elsewhere (a pipe, CI, a test) it prints one plain line
@@ -19,7 +23,7 @@ from rich.progress_bar import ProgressBar
 from rich.table import Table
 from rich.text import Text
 
-from ..orchestrator.status import RunStatus
+from ..orchestrator.status import ENDED, RunStatus
 from ..protocol.testbed import Testbed
 
 GOOD_UG_M3, FAIR_UG_M3 = 12.0, 35.0  # PM2.5 colour bands: green below 12, yellow below 35
@@ -44,7 +48,7 @@ def render(status: RunStatus, grid: list[list[str]] | None = None) -> Renderable
                  ProgressBar(total=max(status.trials_total, 1), completed=status.trials_done,
                              width=24),
                  Text(f"{status.trials_done}/{status.trials_total} done"),
-                 Text(f"ETA {_hms(status.eta_s)}"))
+                 Text(_eta(status)))
     parts: list[RenderableType] = [head]
     if status.description and status.trial is not None:
         parts.append(Text(status.description))
@@ -62,11 +66,12 @@ def render(status: RunStatus, grid: list[list[str]] | None = None) -> Renderable
 
 
 def plain_line(status: RunStatus) -> str:
-    """One log line for a trial or phase: ``trial 2/3 record (cough at [0, 1] E) ETA 0:04:10``."""
+    """One log line for a trial or phase: ``trial 2/3 record (cough at [0, 1] E) ETA 0:04:10``
+    (``... ETA 0:04:10 virtual`` on the simulated clock; no ETA once the run has ended)."""
     words = [_counter(status), status.phase]
     if status.description and status.trial is not None:
         words.append(f"({status.description})")
-    return " ".join([*words, f"ETA {_hms(status.eta_s)}"])
+    return " ".join([*words, _eta(status)]).rstrip()
 
 
 class LiveDisplay:
@@ -89,10 +94,15 @@ class LiveDisplay:
         self._message = ""
         self._held = False
 
+    def _start_live(self) -> None:
+        """A new rich ``Live``: one restarted after :meth:`suspended` would first move the
+        cursor up over its old panel's height, tearing the lines the prompt printed."""
+        self._live = Live(console=self.console, auto_refresh=False, transient=False)
+        self._live.start()
+
     def __enter__(self) -> LiveDisplay:
         if self.console.is_terminal:
-            self._live = Live(console=self.console, auto_refresh=False, transient=False)
-            self._live.start()
+            self._start_live()
         self.refresh()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="aerosafe-display", daemon=True)
@@ -111,18 +121,22 @@ class LiveDisplay:
 
     @contextlib.contextmanager
     def suspended(self) -> Iterator[None]:
-        """Hold the panel while the operator is asked something at the terminal."""
+        """Hold the panel while the operator is asked something at the terminal: the panel is
+        erased (the prompt says why the run waits), and drawn anew below the answer."""
+        live = None
         with self._tick:
             self._held = True
-            if self._live is not None:
-                self._live.stop()
+            live, self._live = self._live, None
+            if live is not None:
+                live.transient = True  # stop() erases it and leaves the cursor where it began
+                live.stop()
         try:
             yield
         finally:
             with self._tick:
                 self._held = False
-                if self._live is not None:
-                    self._live.start()
+                if live is not None:
+                    self._start_live()
             self.refresh()
 
     def refresh(self) -> None:
@@ -149,7 +163,17 @@ class LiveDisplay:
         self.console.print(Text(line), highlight=False, soft_wrap=True)
 
 
-_PHASE_STYLE = {"paused": "bold red", "prompt": "bold yellow", "done": "bold green"}
+_PHASE_STYLE = {"paused": "bold red", "prompt": "bold yellow", "done": "bold green",
+                "stopped": "bold red", "interrupted": "bold red"}
+
+
+def _eta(status: RunStatus) -> str:
+    """``ETA 0:04:10`` (``ETA 0:04:10 virtual`` on the simulated clock); ``""`` once ended."""
+    if status.phase in ENDED:
+        return ""
+    if status.eta_s is None:
+        return "ETA –"
+    return f"ETA {_hms(status.eta_s)}" + (" virtual" if status.virtual else "")
 
 
 def _counter(status: RunStatus) -> str:

@@ -48,7 +48,7 @@ from ..protocol.estimate import estimate
 from ..protocol.plan import RELAY_ROLES, Plan, Prompt, Trial, relay_switches
 from .acquisition import SAMPLE_PERIOD_S, Acquisition
 from .ledger import Ledger
-from .status import RunStatus
+from .status import RunStatus, eta_s
 
 SETUP_ROLES = ("cougher.rover", "purifier.rover", "purifier.fan", "ac")
 ANSWERS = ("resume", "skip", "abort")
@@ -77,6 +77,13 @@ def _unreachable(device: Any) -> str | None:
     """Why a remote device cannot be reached now (its node is offline), or None."""
     health = getattr(device, "health", None)
     return health() if callable(health) else None
+
+
+def _why(exc: BaseException) -> str:
+    """A trial note for what interrupted it: the message, not the exception's class."""
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted by Ctrl-C"
+    return str(exc) or "interrupted"
 
 
 class _TrialEnd(Exception):
@@ -137,7 +144,8 @@ class Engine:
         self._next_tick = 0.0
         self._origin = 0.0
         self._notes: list[str] = []
-        self._estimates = {t.index: t.max_s for t in estimate(self.plan).trials}
+        self._estimates = {t.index: t for t in estimate(self.plan).trials}
+        self._paused_s = self._done_plan_s = 0.0  # for the ETA: time paused, plan done
         self._live, self._placed, self._purifier_baseline = False, None, None
         self._watched = [(role, d) for role, d in self.devices.items()
                          if callable(getattr(d, "health", None))]
@@ -165,9 +173,11 @@ class Engine:
                                 on_error=self._on_sensor_error)
         self.status.update(trials_total=len(self.plan.trials), virtual=self.virtual,
                            trials_done=len(self.plan.trials) - len(todo), now_s=self.clock.now_s)
-        self._began = self.clock.now_s
+        self._began = self._run_began = self.clock.now_s
+        self._paused_s = self._done_plan_s = 0.0
         self._update_eta(todo)
         self.outcomes = []
+        ended = "done"
         mic = self.devices.get("microphone")
         switch = sys.getswitchinterval()
         if not self.virtual:  # a relay edge waits for the GIL at most this long, not 5 ms
@@ -190,6 +200,12 @@ class Engine:
                 todo.discard(step.index)
                 self.status.update(trial=None, trials_done=self.status.trials_done + 1)
                 self._update_eta(todo)
+        except (KeyboardInterrupt, RunTerminated):
+            ended = "interrupted"
+            raise
+        except BaseException:  # an abort at a pause, a device that failed, a bug
+            ended = "stopped"
+            raise
         finally:
             self._relays_off()
             if mic is not None:
@@ -199,13 +215,17 @@ class Engine:
                     self.cough_detector.stop()
             self._acq.stop()
             sys.setswitchinterval(switch)
-            self.status.update(phase="done", trial=None, phase_ends_s=None)
+            self.status.update(phase=ended, trial=None, phase_ends_s=None, eta_s=None)
         return self.outcomes
 
     def _prompt(self, step: Prompt) -> None:
         self.status.update(phase="prompt", phase_ends_s=None, message=step.text)
         self.recorder.event("engine", "prompt", step.text)
-        self.confirm(step.text)
+        began = self.clock.now_s
+        try:
+            self.confirm(step.text)
+        finally:  # the operator's time, not the run's pace
+            self._paused_s += self.clock.now_s - began
 
     # ---- one trial -------------------------------------------------------------------------
     def _trial(self, trial: Trial) -> TrialOutcome:
@@ -220,7 +240,7 @@ class Engine:
         self.recorder.begin_trial(trial)
         self._acq.begin_trial()
         self._began = self.clock.now_s
-        self._eta_rest -= self._estimates.get(trial.index, 0.0)
+        self._eta_rest -= self._planned(trial.index)
         self._notes = []
         self._live = trial.purifier.policy and self.placement is not None
         self._placed, self._purifier_baseline = None, None
@@ -246,7 +266,7 @@ class Engine:
             self._end(trial, "aborted", str(exc))
             raise EngineError(f"trial {trial.index}: {exc}") from exc
         except BaseException as exc:  # SIGTERM, Ctrl-C twice, a bug: end the trial, go up
-            self._end(trial, "interrupted", f"{type(exc).__name__}: {exc}".rstrip(": "))
+            self._end(trial, "interrupted", _why(exc))
             raise
         note = self._end(trial, status)
         return TrialOutcome(trial.index, status, settle_s, note)
@@ -256,6 +276,7 @@ class Engine:
         then ``why`` it ended, once each)."""
         self._relays_off()
         self._sampling = False
+        self._done_plan_s += self._planned(trial.index) - self._plan_left(self.clock.now_s)
         note = "; ".join([*self._notes, *([why] if why and why not in self._notes else [])])
         conditions = {"note": note} if note else {}
         if self._placed is not None:  # where the live placement left the purifier
@@ -474,7 +495,9 @@ class Engine:
     # ---- time, sampling and interlocks -------------------------------------------------------
     def _phase(self, name: str, until_s: float, relative_to: float | None = None) -> None:
         base = self._origin if relative_to is None else relative_to
-        self.status.update(phase=name, phase_ends_s=base + until_s, now_s=self.clock.now_s)
+        now = self.clock.now_s
+        self.status.update(phase=name, phase_ends_s=base + until_s, now_s=now)
+        self.status.update(eta_s=self._eta(now))
 
     def _start_sampling(self, first_tick_s: float) -> None:
         self._sampling = True
@@ -508,10 +531,9 @@ class Engine:
                 else:
                     time.sleep(0)  # the last SPIN_S before a relay edge: poll the clock
             now = self.clock.now_s
-            left = max(0.0, self._estimates.get(trial.index, 0.0) - (now - self._began))
             stale = ({s: now - st.last_seen_s for s, st in self._acq.sensors.items()
                       if now - st.last_seen_s > STALE_S} if self._sampling else {})
-            self.status.update(now_s=now, eta_s=self._eta_rest + left, stale=stale)
+            self.status.update(now_s=now, eta_s=self._eta(now), stale=stale)
             if self._live and self._sampling:
                 self._fan_tick(trial)
             if self.cough_detector is not None:
@@ -555,11 +577,12 @@ class Engine:
             answer = "abort"
         self.recorder.event("engine", "pause answer", answer, trial=trial.index)
         self.status.update(phase=phase)
+        paused = self.clock.now_s - began
+        self._paused_s += paused  # the ETA's pace leaves the pause out
         if answer == "abort":
             raise RunAborted(f"trial {trial.index}: {reason}; the run was stopped")
         if answer == "skip":
             raise _TrialEnd("skipped", reason)
-        paused = self.clock.now_s - began
         silent = [sensor for sensor, _, _ in self._acq.silent()]
         self._acq.forgive()
         for sensor in silent:  # the operator goes on without it for this trial
@@ -608,8 +631,34 @@ class Engine:
             self.status.update(message=f"{sensor}: {message}")
 
     def _update_eta(self, todo: set[int]) -> None:
-        self._eta_rest = sum(self._estimates.get(i, 0.0) for i in todo)
-        self.status.update(eta_s=self._eta_rest)
+        self._eta_rest = sum(self._planned(i) for i in todo)
+        self.status.update(eta_s=self._eta(self.clock.now_s) if todo else 0.0)
+
+    def _planned(self, index: int | None) -> float:
+        """The plan's seconds for a trial (its upper bound: the settle to its timeout)."""
+        planned = self._estimates.get(index) if index is not None else None
+        return planned.max_s if planned is not None else 0.0
+
+    def _plan_left(self, now: float) -> float:
+        """The plan's seconds left of the running trial, from the phase it is in."""
+        index = self.status.trial
+        planned = self._estimates.get(index) if index is not None else None
+        if planned is None:
+            return 0.0
+        phase = self.status.phase
+        if phase == "settle":
+            return max(0.0, (self.status.phase_ends_s or now) - now)
+        if phase in ("baseline", "cough", "record"):  # on the clock from the first cough
+            return max(0.0, self._origin + planned.record_s - now) + planned.settle_max_s
+        return (max(0.0, planned.travel_s - (now - self._began)) + planned.baseline_s
+                + planned.fog_s + planned.record_s + planned.settle_max_s)
+
+    def _eta(self, now: float) -> float:
+        """The rest of the run at the pace so far (:func:`~.status.eta_s`)."""
+        left = self._plan_left(now)
+        done = self._done_plan_s + self._planned(self.status.trial) - left
+        elapsed = now - self._run_began - self._paused_s
+        return eta_s(left + self._eta_rest, done, elapsed, at_least_s=left)
 
     def _relays_off(self) -> None:
         """Every relay off; the ones that were on are recorded as switched off for safety."""

@@ -4,6 +4,12 @@ The engine updates one :class:`RunStatus` in place as it goes; a display polls
 :meth:`RunStatus.snapshot` a few times a second of wall time, whatever the clock. Times are
 on the engine's clock (``now_s``), so a countdown is ``phase_ends_s - now_s`` on virtual time
 too.
+
+The ETA is the plan left (the rest of the running trial and the trials not yet run, as
+:func:`aerosafe_daq.protocol.estimate.estimate` plans them) at the pace measured so far: clock
+seconds taken per planned second of the work done, time paused or at a prompt left out
+(:func:`pace`, :func:`eta_s`). A real testbed is slower than its plan (rovers, device calls,
+the operator), so the plan alone runs out before the run does.
 """
 
 from __future__ import annotations
@@ -12,7 +18,36 @@ import copy
 import threading
 from dataclasses import dataclass, field
 
-PHASES = ("setup", "baseline", "cough", "record", "settle", "paused", "prompt", "done")
+PHASES = ("setup", "baseline", "cough", "record", "settle", "paused", "prompt", "done",
+          "stopped", "interrupted")
+ENDED = ("done", "stopped", "interrupted")
+"""The phases a run ends in: every trial run, stopped (an abort, a device), or interrupted."""
+
+MIN_MEASURED_S = 1.0
+"""Planned seconds of work done before the measured pace is used (until then: the plan's)."""
+MIN_ETA_S = 1.0
+"""The least ETA while work remains: an overrunning phase is not done yet."""
+
+
+def pace(done_plan_s: float, elapsed_s: float, *, min_plan_s: float = MIN_MEASURED_S) -> float:
+    """Clock seconds per planned second of the work done: ``elapsed_s / done_plan_s``.
+
+    1.0 (the plan's own pace) until ``min_plan_s`` of the plan is done, so the first seconds
+    of setup do not give an ETA of hours.
+    """
+    if done_plan_s < min_plan_s or elapsed_s <= 0:
+        return 1.0
+    return elapsed_s / done_plan_s
+
+
+def eta_s(left_plan_s: float, done_plan_s: float, elapsed_s: float, *,
+          at_least_s: float = 0.0) -> float:
+    """Clock seconds the rest of the run should take: the plan left at the pace so far.
+
+    ``elapsed_s`` leaves out time paused; ``at_least_s`` is a floor the caller knows (the
+    running phase's own countdown). Never under :data:`MIN_ETA_S`: call it while work remains.
+    """
+    return max(left_plan_s * pace(done_plan_s, elapsed_s), at_least_s, MIN_ETA_S)
 
 
 @dataclass
@@ -31,7 +66,8 @@ class RunStatus:
     """Clock time the phase is planned to end (``None``: open-ended, like setup)."""
     now_s: float = 0.0
     eta_s: float | None = None
-    """Clock seconds the rest of the run is estimated to take."""
+    """Clock seconds the rest of the run is estimated to take (:func:`eta_s`); ``None`` once
+    the run has ended, or before it is known."""
     latest_pm2_5: dict[str, float] = field(default_factory=dict)
     """Newest PM2.5 reading per sensor id (ug/m3)."""
     stale: dict[str, float] = field(default_factory=dict)
