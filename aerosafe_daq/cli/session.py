@@ -22,9 +22,13 @@ def recover(session: Path = typer.Argument(..., help="The session folder.")) -> 
 
         summary = salvage(session)
     total = sum(summary.messages.values())
-    kept = f"; the torn file is kept as {summary.torn_path}" if summary.torn_path else ""
-    print(f"recovered {total} messages from {summary.path} "
-          f"({', '.join(f'{t}: {n}' for t, n in sorted(summary.messages.items()))}){kept}")
+    topics = ", ".join(f"{t}: {n}" for t, n in sorted(summary.messages.items()))
+    if summary.torn_path is None and not summary.tear:  # the recording was finished
+        print(f"{summary.path} was already complete ({total} messages: {topics}); nothing "
+              "needed recovering (the Parquet tables were rebuilt from it)")
+    else:
+        kept = f"; the torn file is kept as {summary.torn_path}" if summary.torn_path else ""
+        print(f"recovered {total} messages from {summary.path} ({topics}){kept}")
     if summary.tear:
         print(f"the recording ended early: {summary.tear}")
     if summary.audio_files:
