@@ -343,3 +343,22 @@ def test_resuming_a_session_in_the_older_layout_rewrites_it_in_foxglove_s(tmp_pa
     assert all(np.array_equal(b["frames"], v1_frames(k)) for k, b in enumerate(blocks))
     assert [b["first_frame"] for b in blocks] == [0, 256, 512, 1024]
     assert s.events.kind.tolist()[-1] == "set" and len(s.events) == 10
+
+
+def test_the_viewer_shows_a_recording_in_the_older_layout(tmp_path):
+    pytest.importorskip("rerun")
+    from aerosafe_daq.protocol import load_protocol
+    from aerosafe_daq.recording.export import plain
+    from aerosafe_daq.viz.rerun_view import save_session
+    from tests.conftest import PROTOCOLS
+
+    folder = tmp_path / "v1"
+    shutil.copytree(V1, folder)
+    recover(folder)
+    meta = json.loads((folder / "session.json").read_text())
+    meta["testbed"] = plain(load_protocol(PROTOCOLS / "quickstart.yaml").testbed)  # it had none
+    (folder / "session.json").write_text(json.dumps(meta))
+    summary = save_session(Session(folder), tmp_path / "v1.rrd")
+    assert summary.rows["/audio/array/level"] == 4  # its four x-aerosafe-pcm blocks
+    assert summary.rows["/events"] == 9  # from events.parquet, rebuilt from aerosafe.Event
+    assert summary.rows["/world/cougher"] == 2  # home at the start, then its recorded pose
