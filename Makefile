@@ -21,11 +21,11 @@ $(BIN)/python:
 
 # One stamp per set of extras, redone when pyproject.toml changes.
 $(VENV)/.stamp-demo: pyproject.toml | $(BIN)/python
-	$(PIP) install --quiet -e '.[plot]'
+	$(PIP) install --quiet -e '.[lab,plot]'
 	touch $@
 
 $(VENV)/.stamp-dev: pyproject.toml | $(BIN)/python
-	$(PIP) install --quiet -e '.[dev,plot,hw,ml,cough,viz,audio,dask]'
+	$(PIP) install --quiet -e '.[dev,lab,plot,hw,ml,cough,viz,audio,dask]'
 	touch $@
 
 demo: $(VENV)/.stamp-demo

@@ -275,9 +275,13 @@ class NodeProcess:
     the node printed); :meth:`stop` is SIGTERM (relays off, ``offline`` said), :meth:`kill`
     SIGKILL (the broker publishes its will). ``lines`` is everything it printed."""
 
-    def __init__(self, name: str, profile: Path, broker_url: str, *args: str):
+    def __init__(self, name: str, profile: Path, broker_url: str, *args: str,
+                 light: bool = False):
         self.name = name
-        self.command = [sys.executable, "-m", "aerosafe_daq", "node", "--profile",
+        # light: as the node install runs it, with pandas, scipy & co. absent (light_node.py)
+        runner = [str(Path(__file__).with_name("light_node.py"))] if light else [
+            "-m", "aerosafe_daq"]
+        self.command = [sys.executable, *runner, "node", "--profile",
                         str(profile), "--broker", broker_url, "--name", name, *args]
         self.proc: subprocess.Popen | None = None
         self.lines: list[str] = []

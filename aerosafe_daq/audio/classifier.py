@@ -27,6 +27,7 @@ import soundfile as sf
 from .. import __version__
 from ..errors import ModelError
 from ..extras import need
+from ..provenance import software
 from .events import DEFAULT_HOP_S, Detection, find_events
 from .frontend import SAMPLE_RATE_HZ, FrontEnd, to_mono_16k
 from .synth import Clip
@@ -284,6 +285,7 @@ class CoughDetector:
                 "train_sources": self.train_sources_, "data": list(data),
                 "negatives": list(getattr(self, "negatives_", [])),
                 "package_version": __version__,
+                "software": software(),
                 "created": datetime.now(UTC).isoformat(timespec="seconds")}
         (run_dir / MODEL_JSON).write_text(json.dumps(meta, indent=2) + "\n")
         return run_dir

@@ -41,6 +41,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import ModelError
+from ..provenance import software
 from .classifier import Augmenter, augmentation_pools, crop_window, load_clip
 from .events import DEFAULT_HOP_S, Detection, find_events
 from .frontend import SAMPLE_RATE_HZ, FrontEnd, to_mono_16k
@@ -318,6 +319,7 @@ class YamnetCoughDetector:
                 "validation": self.validation_, "train_sources": self.train_sources_,
                 "data": list(data), "negatives": self.negatives_,
                 "package_version": __version__,
+                "software": software(),
                 "created": datetime.now(UTC).isoformat(timespec="seconds")}
         tmp = run_dir / (MODEL_JSON + ".tmp")
         tmp.write_text(json.dumps(meta, indent=2) + "\n")

@@ -19,9 +19,10 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .common import ArgumentError, console, reporting
+from .common import ArgumentError, console, examples_epilog, reporting
 
-DATA_HELP = "A session folder or a folder of sessions; repeat --data for more."
+DATA_HELP = ("A session folder or a folder of sessions ('sample': the shipped sample "
+             "corpus); repeat --data for more.")
 CONFIG_HELP = "Hyper-parameters: default, or tiny (a few epochs, small nets: a quick look, CI)."
 JSON_KEYS = ("model", "residual", "mae", "mse", "rho", "mrte_s")
 
@@ -31,7 +32,10 @@ evaluate_app = typer.Typer(name="evaluate", no_args_is_help=True,
 
 
 def register(root: typer.Typer) -> None:
-    root.command("train")(train)
+    root.command("train", epilog=examples_epilog(
+        "aerosafe train --data datasets/sample --model compartment --out runs/compartment",
+        "aerosafe train --data datasets/sample --model comp-lstm-res --maml --out runs/res"))(
+        train)
     root.add_typer(evaluate_app)
 
 
@@ -191,8 +195,11 @@ def _load(data: list[Path], size: str, *, t_s=None, **kwargs):
 
 
 def _exists(path: Path) -> None:
-    if not path.exists():
-        raise ArgumentError(f"{path}: no such file or folder")
+    from ..models.data import SAMPLE
+
+    if not path.exists() and str(path) != SAMPLE:
+        raise ArgumentError(f"{path}: no such file or folder ({SAMPLE!r} is the shipped "
+                            "sample corpus)")
 
 
 def _shots(text: str) -> tuple[int, ...]:
@@ -211,11 +218,13 @@ def _meta(trials, **extra) -> dict:
 
 
 def _print(header, rows, title: str) -> None:
-    table = Table(title=title, title_justify="left")
+    from rich.markup import escape
+
+    table = Table(title=escape(title), title_justify="left")
     for i, name in enumerate(header):
-        table.add_column(name, justify="left" if i < 3 else "right")
+        table.add_column(escape(name), justify="left" if i < 3 else "right")
     for cells in rows:
-        table.add_row(*cells)
+        table.add_row(*(escape(str(c)) for c in cells))
     console.print(table)
 
 

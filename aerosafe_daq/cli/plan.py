@@ -8,19 +8,25 @@ from pathlib import Path
 
 import typer
 from rich import box
+from rich.markup import escape
 from rich.table import Table
 
+from .. import examples
 from ..errors import ProtocolError
 from ..protocol import Plan, estimate, load_profile, load_protocol, load_testbed
 from ..protocol.plan import timeline
 from ..protocol.source import read_yaml
 from ..units import format_duration, short_duration
-from .common import EXIT_USAGE, console, print_error, reporting
+from .common import EXIT_USAGE, console, examples_epilog, print_error, reporting
 
 
 def register(app: typer.Typer) -> None:
-    app.command("validate")(validate)
-    app.command("plan")(plan)
+    app.command("validate", epilog=examples_epilog(
+        "aerosafe validate protocols/quickstart.yaml",
+        "aerosafe validate protocols/*.yaml"))(validate)
+    app.command("plan", epilog=examples_epilog(
+        "aerosafe plan protocols/grid-sweep.yaml",
+        "aerosafe plan protocols/quickstart.yaml --json"))(plan)
 
 
 def validate(
@@ -39,8 +45,20 @@ def validate(
         raise typer.Exit(EXIT_USAGE)
 
 
+def _shipped(path: Path) -> Path:
+    if path.exists() or not examples.looks_like_name(path):
+        return path
+    for kind in examples.KINDS:
+        found = examples.shipped(kind, str(path))
+        if found is not None:
+            return found
+    return examples.resolve("protocol", path)  # raises, listing the shipped protocols
+
+
 def _check(path: Path) -> str:
-    """Validate one file of whichever kind it is (told apart by its keys)."""
+    """Validate one file of whichever kind it is (told apart by its keys); a bare name is a
+    shipped protocol, testbed or device profile."""
+    path = _shipped(path)
     data = read_yaml(path).data
     keys = set(data) if isinstance(data, dict) else set()
     if "trials" not in keys and "grid" in keys:
@@ -87,7 +105,7 @@ def plan_json(plan: Plan) -> dict:
 
 def print_plan(plan: Plan) -> None:
     est = estimate(plan)
-    table = Table(title=f"{plan.name}: {len(plan.trials)} trials (seed {plan.seed})",
+    table = Table(title=escape(f"{plan.name}: {len(plan.trials)} trials (seed {plan.seed})"),
                   box=box.SIMPLE_HEAD)
     layouts = any(t.layout != plan.trials[0].layout for t in plan.trials)
     columns = ["#", "cough", "AC", "purifier", "coughs", "base/rec", "settle",
@@ -106,13 +124,14 @@ def print_plan(plan: Plan) -> None:
                f"{short_duration(trial.baseline_s)}/{short_duration(trial.record_s)}",
                "none" if settle.until == "none" else f"<={short_duration(settle.timeout_s)}",
                *([trial.layout] if layouts else []), short_duration(trial_est.max_s)]
-        table.add_row(*row)
+        table.add_row(*map(escape, row))
     console.print(table)
     for prompt in plan.prompts:
-        console.print(f"> prompt before trial {prompt.before_trial}: {prompt.text}")
+        console.print(f"> prompt before trial {prompt.before_trial}: {prompt.text}",
+                      markup=False)
     if plan.skipped:
         console.print(f"{len(plan.skipped)} sweep combination(s) left out, e.g. "
-                      f"{plan.skipped[0].reason}")
+                      f"{plan.skipped[0].reason}", markup=False)
     console.print(f"Estimate: at most {format_duration(est.duration_s)} "
                   f"(every settle to its timeout), at least {format_duration(est.duration_min_s)}")
     console.print(f"Protocol hash {plan.protocol_hash}")
@@ -122,5 +141,5 @@ def print_plan(plan: Plan) -> None:
             actions.add_column(column)
         for action in timeline(plan.trials[0]):
             t = "setup" if action.t_s is None else f"{action.t_s:+g}"
-            actions.add_row(t, action.role, action.command, action.detail)
+            actions.add_row(*map(escape, (t, action.role, action.command, action.detail)))
         console.print(actions)

@@ -2,40 +2,37 @@
 
 ``aerosafe run --resume SESSION`` carries on a session that crashed or was stopped, at the
 first trial its ledger does not show as done. Ctrl-C pauses and asks (resume, skip the trial,
-abort); SIGTERM ends the run with every relay off and the recording finished. ``--view``
-streams the run to a Rerun viewer as it is recorded (and saves it as ``SESSION/live.rrd``).
+abort); SIGTERM, SIGHUP or SIGQUIT ends the run with every relay off and the recording
+finished. ``--view`` streams the run to a Rerun viewer as it is recorded (and saves it as
+``SESSION/live.rrd``). The run itself is the library's (``aerosafe_daq.run``, in
+:mod:`aerosafe_daq.orchestrator.runner`); this module adds the live panel, the operator's
+questions at the terminal and the summary.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
-import signal
 import sys
-import threading
-import time
-from collections.abc import Iterator
-from dataclasses import replace
 from pathlib import Path
 
 import typer
 
-from ..devices.registry import context_for, open_device, profile_roles
-from ..orchestrator.engine import EngineError, RunTerminated
-from ..orchestrator.ledger import LEDGER_NAME, Ledger
-from ..protocol import load_protocol
-from ..remote.client import links
-from .common import ArgumentError, console, reporting
+from ..orchestrator import runner
+from .common import ArgumentError, console, examples_epilog, reporting
 
-CLOCKS = ("auto", "sim", "real")
+CLOCKS = runner.CLOCKS
 
 
 def register(root: typer.Typer) -> None:
-    root.command("run")(run)
+    root.command("run", epilog=examples_epilog(
+        "aerosafe run protocols/quickstart.yaml --out datasets/qs",
+        "aerosafe run protocols/quickstart.yaml --clock real --view",
+        "aerosafe run --resume datasets/qs"))(run)
 
 
 def run(
-    protocol: Path | None = typer.Argument(None, help="The protocol file (not with --resume)."),
+    protocol: Path | None = typer.Argument(
+        None, help="The protocol file, or a shipped protocol's name (quickstart, grid-sweep "
+        "...; not with --resume)."),
     devices: Path | None = typer.Option(None, "--devices", help="Device profile to use instead "
                                         "of the protocol's."),
     out: Path | None = typer.Option(None, help="Session folder (default "
@@ -66,214 +63,61 @@ def run(
                     or placement_model is not None or cough_model is not None:
                 raise ArgumentError("--resume takes the session folder only: the protocol, "
                                     "devices and clock are the session's own")
-            code = _run(*_resumed(resume), resume=True, view=view)
+            code = _run(*runner.resumed(resume), resume=True, view=view)
         elif protocol is None:
-            raise ArgumentError("name a protocol file (or --resume SESSION)")
+            raise ArgumentError("name a protocol file or a shipped protocol (or --resume "
+                                "SESSION)")
         else:
-            plan = load_protocol(protocol, devices)
-            code = _run(plan, out, clock, {"protocol_file": str(protocol.resolve()),
-                                           "devices_file": str(devices.resolve())
-                                           if devices else None, "clock_mode": clock,
-                                           "operator": operator or _login(),
-                                           "placement_model": str(placement_model.resolve())
-                                           if placement_model else None,
-                                           "cough_model": str(cough_model.resolve())
-                                           if cough_model else None},
-                        resume=False, view=view)
+            plan, given = runner.prepare(protocol, devices=devices, clock=clock,
+                                         operator=operator, placement_model=placement_model,
+                                         cough_model=cough_model)
+            code = _run(plan, out, clock, given, resume=False, view=view)
     if code:
         raise typer.Exit(code)
 
 
-def _login() -> str | None:
-    import getpass
-
-    try:
-        return getpass.getuser()
-    except (KeyError, OSError):
-        return None
-
-
-def _resumed(session: Path):
-    meta_path = session / "session.json"
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ArgumentError(f"{meta_path}: not a session to resume ({exc})") from None
-    if not (session / LEDGER_NAME).exists() or not meta.get("protocol_file"):
-        raise ArgumentError(f"{session}: this session has no ledger; it cannot be resumed")
-    plan = load_protocol(meta["protocol_file"], meta.get("devices_file"))
-    if plan.protocol_hash != meta.get("protocol_hash"):
-        raise ArgumentError(f"{meta['protocol_file']}: the protocol, its testbed or its device "
-                            "profile changed since the session started; resume needs them as "
-                            "they were (or start a new session)")
-    given = {k: meta.get(k) for k in ("protocol_file", "devices_file", "clock_mode",
-                                      "placement_model", "cough_model")}
-    return plan, session, meta.get("clock_mode") or "auto", given
-
-
 def _run(plan, out: Path | None, clock_mode: str, given: dict, *, resume: bool,
          view: bool = False) -> int:
-    from ..orchestrator import Engine, RunStatus
-    from ..recording import Recorder
+    """The library's run with the live panel on a terminal; the summary and the exit code."""
+    from ..orchestrator import RunStatus
     from .display import LiveDisplay, grid_of
 
-    if view:
-        from ..viz.rerun_scene import rerun
-
-        rerun()  # not installed: say so now, before any device moves
-
-    profile, testbed = plan.profile, plan.testbed
-    placement = _placement(plan, given.get("placement_model"))  # before anything moves
-    cough_model = _cough_model(given.get("cough_model"), profile)
-    roles = profile_roles(profile, [s.id for s in testbed.sensors])
     status = RunStatus(protocol=plan.name)
-    display = LiveDisplay(status, console, grid=grid_of(testbed))
-    operator = _Operator(_held(display, _confirm(profile.all_simulated)))
-    context = replace(context_for(profile, testbed, plan.seed, real_time={
-        "auto": None, "sim": False, "real": True}[clock_mode]), operator=operator)
-    clock, world = context.clock, context.world
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(clock.time_ns() / 1e9))
-    session = out or Path("datasets") / f"{plan.name}-{stamp}"
-    if not resume and (session / LEDGER_NAME).exists():
-        raise ArgumentError(f"{session} already holds a session: resume it with "
-                            f"aerosafe run --resume {session}, or choose another --out")
-    ledger = Ledger(session)  # writes nothing until the run starts
-    todo = ledger.state.unfinished([t.index for t in plan.trials])
-    if resume and not todo:
-        print(f"session {session}: every trial is done or skipped; nothing to resume")
-        return 0
-    status.update(session=str(session))
-    stopped, engine = None, None
-    with _signals(lambda: engine), contextlib.ExitStack() as stack:
-        try:
-            opened = {}
-            for role, entry in roles:
-                opened[role] = stack.enter_context(open_device(role, entry, context))
-            session.mkdir(parents=True, exist_ok=True)
-            meta = {"protocol": plan.protocol.model_dump(mode="json"),
-                    "protocol_hash": plan.protocol_hash, "seed": plan.seed, **given,
-                    "testbed": testbed.model_dump(mode="json"),
-                    "device_profile": profile.model_dump(mode="json"),
-                    "sensors": {r: d.describe().to_dict() for r, d in opened.items()
-                                if r.startswith("sensors.")},
-                    "realised_order": [t.index for t in plan.trials]}
-            remote = links(opened)
-            if remote:
-                meta["nodes"] = {name: {"broker": link.config.url, "boot": node.boot,
-                                        "clock_offset_ns": node.offset_ns,
-                                        "rtt_ns": node.rtt_ns}
-                                 for link in remote for name, node in link.nodes.items()
-                                 if node.users}
-            live = _live_view(stack, testbed, session, "microphone" in opened) if view else None
-            recorder = stack.enter_context(Recorder(session, meta=meta, clock=clock,
-                                                    resume=resume))
-            for link in remote:  # nodes going offline and back, clock probes: events
-                link.listeners.append(lambda source, kind, value, host_ns, r=recorder:
-                                      r.event(source, kind, value, host_ns=host_ns))
-            for name, info in meta.get("nodes", {}).items():
-                recorder.event(f"nodes.{name}", "clock", info)
-            if live is not None:
-                recorder.subscribe(live)
-            ledger.run(resume=resume, trials=todo)
-            limits = {role.partition(".")[2]: float(getattr(entry, "silent_limit", 10.0))
-                      for role, entry in roles if role.startswith("sensors.")}
-            engine = Engine(plan, opened, clock, recorder, world=world, ledger=ledger,
-                            only=todo, confirm=operator.confirm, ask=_held(display, _ask),
-                            progress=print, silent_limits=limits, status=status,
-                            placement=placement, node_wait_s=float(
-                                profile.broker.node_wait) if profile.broker else 600.0,
-                            cough_detector=_cough_detector(cough_model, opened, testbed,
-                                                           recorder, clock))
-            if resume:
-                print(f"resuming {session}: {len(todo)} of {len(plan.trials)} trials to run "
-                      f"(trials {', '.join(str(i) for i in todo)})")
-            with display if console.is_terminal else contextlib.nullcontext():
-                engine.run()
-        except EngineError as exc:  # an answer to a pause, a relay that failed, SIGTERM
-            stopped = str(exc)
-            if engine is None:  # SIGTERM before the first trial: nothing was recorded
-                print(f"run {stopped} before it started", file=sys.stderr)
-                return 1
-        except KeyboardInterrupt:
-            stopped = "interrupted"
-            if engine is None:  # before the first trial: nothing was recorded
-                print(f"run {stopped} before it started", file=sys.stderr)
-                return 1
-    return _summary(plan, session, engine, stopped)
+    display = LiveDisplay(status, console, grid=grid_of(plan.testbed))
+    report = runner.execute(
+        plan, out, clock_mode, given, resume=resume, view=view, status=status,
+        ask=_held(display, runner.terminal_ask),
+        confirm=_held(display, runner.terminal_confirm(plan.profile.all_simulated)),
+        progress=print, shown=display if console.is_terminal else None,
+        pause_on_interrupt=True)
+    if not report.started:
+        if report.stopped:  # before the first trial: nothing was recorded
+            print(f"run {report.stopped} before it started", file=sys.stderr)
+            return 1
+        return 0  # nothing left to resume
+    return _summary(report)
 
 
-def _live_view(stack: contextlib.ExitStack, testbed, session: Path, audio: bool):
-    """A live Rerun view of the run, to subscribe to its recorder. Opened before the recorder,
-    so it closes after it (everything recorded has been shown)."""
-    from ..viz.live import open_live_view
-
-    live, where = open_live_view(testbed, session, mics=["array"] if audio else [])
-    print(where)
-    stack.callback(live.close)
-    return live
-
-
-def _cough_model(model_dir: str | None, profile):
-    """The classifier of ``--cough-model`` (none: ``None``), loaded before anything moves or
-    any session folder is made, so a bad run folder costs nothing."""
-    if not model_dir:
-        return None
-    if profile.microphone is None:
-        raise ArgumentError("--cough-model needs a microphone in the device profile (e.g. "
-                            "devices/sim-audio.yaml)")
-    from ..audio.pretrained import load_detector
-
-    return load_detector(Path(model_dir))
-
-
-def _cough_detector(model, opened: dict, testbed, recorder, clock):
-    """The live cough detector of ``--cough-model`` on the microphone (none: ``None``)."""
-    if model is None:
-        return None
-    from ..audio.live import LiveDetector
-    from ..clock import SimClock
-
-    return LiveDetector(model, opened["microphone"].samplerate, testbed=testbed,
-                        recorder=recorder, threaded=not isinstance(clock, SimClock))
-
-
-def _placement(plan, model_dir: str | None):
-    """The live placement of the plan's ``purifier: {cell: policy}`` trials (none: ``None``)."""
-    if not any(t.purifier.power and t.purifier.policy for t in plan.trials):
-        return None
-    from ..placement import live_placement
-
-    return live_placement(plan, model_dir)
-
-
-def _summary(plan, session: Path, engine, stopped: str | None) -> int:
+def _summary(report: runner.RunReport) -> int:
     """What happened, where it is, and what to do next; the exit code."""
-    state = engine.ledger.state
-    done = sum(state.status.get(t.index) == "done" for t in plan.trials)
-    print(f"session {session}: {done} of {len(plan.trials)} trials done "
+    plan, session, stopped = report.plan, report.session, report.stopped
+    print(f"session {session}: {report.done} of {len(plan.trials)} trials done "
           f"(pm.parquet, events.parquet, trials.parquet, recording.mcap)")
-    for outcome in engine.outcomes:
+    for outcome in report.outcomes:
         if outcome.status != "done":
             print(f"  trial {outcome.index}: {outcome.status} ({outcome.note})")
     if stopped:
         print(f"run stopped: {stopped}\ncarry on with: aerosafe run --resume {session}",
               file=sys.stderr)
         return 1
-    unfinished = state.unfinished([t.index for t in plan.trials])
+    unfinished = report.unfinished
     if unfinished:  # aborted by an interlock: the operator fixes the cause and resumes
         print(f"to run trials {', '.join(map(str, unfinished))} again: "
               f"aerosafe run --resume {session}")
         return 1
-    print(f"next: read it in Python with aerosafe_daq.recording.Session('{session}')"
+    print(f"next: read it in Python with aerosafe_daq.Session('{session}')"
           " (.pm, .events, .trials; see docs/running.md)")
     return 0
-
-
-class _Operator:
-    """The person at the testbed, for devices that need a hand (the manual AC)."""
-
-    def __init__(self, confirm):
-        self.confirm = confirm
 
 
 def _held(display, ask):
@@ -286,61 +130,3 @@ def _held(display, ask):
             return ask(message)
 
     return held
-
-
-@contextlib.contextmanager
-def _signals(engine) -> Iterator[None]:
-    """Ctrl-C pauses the engine (``engine()`` gives it; a second Ctrl-C while paused, or one
-    before the run starts, interrupts); SIGTERM switches every relay off at once and ends the
-    run, recording finished."""
-    from ..devices import relay
-
-    def on_int(signum, frame):
-        running = engine()
-        if running is None or running.status.phase == "paused":
-            raise KeyboardInterrupt
-        running.request_pause()
-
-    def on_term(signum, frame):
-        relay.all_off()  # first of all, wherever the engine is
-        running = engine()
-        if running is None or running.status.phase in ("paused", "prompt"):
-            raise RunTerminated("ended by SIGTERM")  # not started, or waiting for an answer
-        running.request_stop("ended by SIGTERM")  # at its next look, between two steps
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = signal.signal(signal.SIGINT, on_int), signal.signal(signal.SIGTERM, on_term)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, old[0])
-        signal.signal(signal.SIGTERM, old[1])
-
-
-def _ask(reason: str) -> str:
-    """The operator's answer at a pause; an unattended run (no terminal) stops."""
-    if not sys.stdin.isatty():
-        print(f"paused: {reason}; no operator at a terminal, so the run stops",
-              file=sys.stderr)
-        return "abort"
-    while True:
-        try:
-            answer = input(f"paused: {reason}. [r]esume, [s]kip trial, [a]bort? ").strip()
-        except EOFError:
-            return "abort"
-        for choice in ("resume", "skip", "abort"):
-            if answer and choice.startswith(answer.lower()):
-                return choice
-
-
-def _confirm(simulated: bool):
-    if simulated:
-        return lambda message: print(f"prompt (simulated testbed, going on): {message}")
-
-    def ask(message: str) -> None:
-        # the CLI, not a driver, asks the operator
-        input(f"{message} " if "Enter" in message else f"{message} [Enter] ")
-
-    return ask

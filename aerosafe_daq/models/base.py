@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import ModelError
 from ..extras import need
+from ..provenance import software
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -182,6 +183,7 @@ def save_model(est: Estimator, run_dir: str | Path) -> Path:
     meta = {"name": est.name, "params": _plain(est.get_params()), "grid": est.grid_.to_dict(),
             "norm": est.norm_.to_dict(), "t_s": [float(t) for t in est.t_s_],
             "feature_version": FEATURE_VERSION, "package_version": __version__,
+            "software": software(),
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "training": getattr(est, "training_", {})}
     est._save(run_dir)

@@ -27,9 +27,13 @@ import numpy as np
 import pandas as pd
 
 from ..catalog import PURIFIERS
+from ..examples import sample_corpus
 from ..recording.export import SESSION_NAME
 from ..recording.reader import Session, SessionError
 from .base import ModelError
+
+SAMPLE = "sample"
+"""The name ``--data`` takes for the sample corpus shipped with the package."""
 
 FEATURE_VERSION = 1
 """Layout of :func:`global_features` and :func:`node_features`; bump when it changes."""
@@ -240,7 +244,8 @@ def load_trials(paths: str | Path | Iterable[str | Path | Session], *, size: str
                 progress: Progress | None = None) -> Trials:
     """The done, coughed trials of session folders as tensors (module docstring).
 
-    ``paths``: session folders, or folders holding session folders. ``norm`` is fitted on the
+    ``paths``: session folders, or folders holding session folders; ``"sample"`` (when no such
+    folder exists here) is the sample corpus shipped with the package. ``norm`` is fitted on the
     loaded excess when ``None``; ``grid`` (a trained model's) must match the sessions' testbed.
     Trials whose purifier follows the live policy are left out (its cell changes mid-trial).
     """
@@ -293,13 +298,15 @@ def _sessions(paths: str | Path | Iterable[str | Path | Session]) -> list[Sessio
             out.append(p)
             continue
         path = Path(p)
+        if str(p) == SAMPLE and not path.exists():  # ``--data sample``: the shipped sample
+            path = sample_corpus()
         if (path / SESSION_NAME).is_file():
             out.append(Session(path))
         elif path.is_dir() and (inner := sorted(q.parent for q in path.glob(f"*/{SESSION_NAME}"))):
             out.extend(Session(q) for q in inner)
         else:
             raise ModelError(f"{path}: not a session folder (no {SESSION_NAME}) nor a folder "
-                             "of sessions")
+                             f"of sessions ({SAMPLE!r} is the shipped sample corpus)")
     if not out:
         raise ModelError("no session given")
     ids = [s.id for s in out]

@@ -15,6 +15,7 @@ from typing import Any
 
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
+from .. import examples
 from ..errors import Problem, ProtocolError
 from .expand import Expander, check_all_cell
 from .model import Entry, Protocol
@@ -28,6 +29,8 @@ _PLACEHOLDER_TRIALS = [{"prompt": "placeholder"}]
 
 
 def load_testbed(path: str | Path, name: str | None = None) -> Testbed:
+    """Read and check a testbed file, or a shipped testbed by name (``chamber-3x3``)."""
+    path = examples.resolve("testbed", path)
     source = _mapping(read_yaml(path, name), "a testbed")
     testbed, problems = validate(Testbed, source)
     if testbed is not None:
@@ -65,6 +68,8 @@ def _resolve_sim_files(testbed: Testbed, folder: Path, source: Source
 
 def load_profile(path: str | Path, testbed: Testbed | None = None,
                  name: str | None = None) -> DeviceProfile:
+    """Read and check a device profile, or a shipped one by name (``sim``, ``lab``)."""
+    path = examples.resolve("devices", path)
     source = _mapping(read_yaml(path, name), "a device profile")
     profile, problems = validate(DeviceProfile, source)
     if profile is not None:
@@ -89,15 +94,15 @@ def _entries(model: BaseModel):
 
 
 def load_protocol(path: str | Path, devices: str | Path | None = None) -> Plan:
-    """Read, check and expand a protocol file into a Plan.
+    """Read, check and expand a protocol file (or a shipped protocol by name) into a Plan.
 
     ``devices`` is a device profile to use instead of the one the protocol names (``aerosafe
     run --devices``); a relative path is taken from the current directory.
     """
-    path = Path(path)
+    path = examples.resolve("protocol", path)
     source = _mapping(read_yaml(path, str(path)), "a protocol")
     if devices is not None:
-        source.data["devices"] = str(Path(devices).resolve())
+        source.data["devices"] = str(examples.resolve("devices", devices).resolve())
     protocol, problems = validate(Protocol, source)
     entries: list[tuple[int, Any]] | None = None
     if protocol is None:  # still check what can be checked, so all problems come at once
@@ -187,6 +192,8 @@ def _load_ref(source: Source, key: str, protocol_path: Path, problems: list[Prob
     if not isinstance(ref, str):
         return None  # reported by validation
     target = Path(ref) if Path(ref).is_absolute() else protocol_path.parent / ref
+    if not target.exists():  # a shipped one by name (``testbed: chamber-3x3``)
+        target = examples.shipped(key, ref) or target
     if not target.is_file():
         problems.append(source.problem((key,), f"{key} file {ref!r} not found "
                                        f"(looked for {target})"))

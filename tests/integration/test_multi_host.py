@@ -67,7 +67,7 @@ def lab_hosts(tmp_path, broker):
             "cougher": {role: {**remote, "node": "pi-cougher", "device": f"cougher.{role}"}
                         for role in ("rover", "fog", "compressor")},
             "ac": {"driver": "sim"}})
-        args = ("--testbed", str(TESTBED), "--grace", str(GRACE_S))
+        args = ("--testbed", str(TESTBED), "--grace", f"{GRACE_S:g} s")
         # both nodes run as the light node install would: no pandas, pyarrow, scipy, torch
         nodes = {"pi-sensors": NodeProcess("pi-sensors", pi_sensors, broker.url, *args,
                                            light=True),
