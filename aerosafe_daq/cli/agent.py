@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from .common import ArgumentError, reporting
+from .common import ArgumentError, parse_duration, reporting
 from .sim import DEFAULT_TESTBED
 
 
@@ -27,8 +27,8 @@ def agent(
     start_cell: str = typer.Option("", help="ROW,COL where the rover starts (default: the "
                                    "home of --role, else the first accessible cell)."),
     role: str = typer.Option("", help="cougher or purifier: start at that agent's home cell."),
-    goto_timeout: float = typer.Option(120.0, help="Longest goto (s) when a request gives no "
-                                       "timeout_s."),
+    goto_timeout: str = typer.Option("2 min", help="Longest goto when a request gives no "
+                                     "timeout_s: a duration ('120 s')."),
 ) -> None:
     """Serve goto/pose/stop/ping for one rover until Ctrl-C (or SIGTERM); the rover stops then."""
     with reporting():
@@ -39,14 +39,15 @@ def agent(
             testbed = DEFAULT_TESTBED
         bed = load_testbed(testbed) if testbed is not None else None
         cell, heading = _start(bed, start_cell, role)
-        if not 0 < goto_timeout <= 3600:
-            raise ArgumentError(f"--goto-timeout {goto_timeout:g} s: use more than 0 and at "
+        goto_timeout_s = parse_duration(goto_timeout, "--goto-timeout")
+        if not 0 < goto_timeout_s <= 3600:
+            raise ArgumentError(f"--goto-timeout {goto_timeout_s:g} s: use more than 0 and at "
                                 "most 3600 s")
         motion = open_backend(backend, BackendOptions(
             testbed=bed, layout=layout, speed_m_per_s=speed, start_cell=cell,
             start_heading=heading))
         try:
-            server = open_server(listen, motion, goto_timeout_s=goto_timeout)
+            server = open_server(listen, motion, goto_timeout_s=goto_timeout_s)
             where = server.address
             where = f"{where[0]}:{where[1]}" if isinstance(where, tuple) else where
             print(f"aerosafe agent: {backend} backend serving on {where}"

@@ -17,7 +17,7 @@ from . import run as run_commands
 from . import session as session_commands
 from . import sim as sim_commands
 from . import view as view_commands
-from .common import state
+from .common import HELP_MARKUP, state
 
 app = typer.Typer(
     name="aerosafe",
@@ -25,6 +25,7 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    rich_markup_mode=HELP_MARKUP,
 )
 
 

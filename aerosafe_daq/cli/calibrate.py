@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from ..protocol import load_testbed
-from .common import ArgumentError, reporting
+from .common import ArgumentError, parse_duration, reporting
 
 
 def register(app: typer.Typer) -> None:
@@ -32,7 +32,8 @@ def calibrate(
         None, help="A Dask scheduler to run the twins on instead: tcp://HOST:8786."),
     aerosol: str | None = typer.Option(None, help="The aerosol of the recordings (default: "
                                        "the testbed's, or a conditions.yaml's)."),
-    max_record: float = typer.Option(1800.0, help="Seconds after each release compared."),
+    max_record: str = typer.Option("30 min", help="How long after each release is compared: "
+                                   "a duration."),
     gains: bool = typer.Option(True, help="Fit a gain per sensor as well."),
     plot: Path | None = typer.Option(None, help="Figure of real against twin curves "
                                      "(default: beside --out, .png)."),
@@ -52,7 +53,8 @@ def calibrate(
             raise ArgumentError(f"--resolution {resolution} m: use 0.05 to 0.5 m")
         if budget < 8:
             raise ArgumentError(f"--budget {budget}: at least 8 twin evaluations")
-        cases = cases_from(data, bed, max_record_s=max_record, aerosol=aerosol)
+        cases = cases_from(data, bed, max_record_s=parse_duration(max_record, "--max-record"),
+                           aerosol=aerosol)
         chosen = _free(free, cases, FREE_DEFAULT, PARAMETERS)
         say = (lambda m: None) if as_json else (lambda m: print(m, flush=True))
         say(f"{len(cases)} releases from {len({c.run for c in cases})} runs; fitting "

@@ -17,6 +17,10 @@ console = Console()
 if not console.is_terminal:  # piped to a file or a log: do not squeeze tables into 80 columns
     console.width = max(console.width, 120)
 state = {"debug": False}
+HELP_MARKUP = None
+"""Every ``typer.Typer`` of the CLI takes this ``rich_markup_mode``: click's plain help. Typer's
+rich help (its default with rich installed) shows ``<bool>`` after every flag, ``--help``
+included, and reads ``[hw]`` in a help text as markup and drops it."""
 
 
 @contextlib.contextmanager
@@ -41,6 +45,23 @@ def print_error(exc: AerosafeError) -> None:
             print(problem, file=sys.stderr)
     else:
         print(f"error: {exc}", file=sys.stderr)
+
+
+def parse_duration(text: str, option: str) -> float:
+    """Seconds of a duration option, read as a protocol's durations are (``"2 min"``, ``"30 s"``);
+    a bare number is refused with the protocol's message, the option named."""
+    from ..errors import UnitError
+    from ..units import parse
+
+    try:
+        return parse(text, "duration")
+    except UnitError as exc:
+        raise ArgumentError(f"{option}: {exc}") from None
+
+
+def examples_epilog(*lines: str) -> str:
+    """A command's help epilog: ``Examples:`` and the command lines, kept as written."""
+    return "Examples:\n\n\b\n" + "\n".join(f"  {line}" for line in lines)
 
 
 def parse_cell(text: str, what: str) -> tuple[int, int]:

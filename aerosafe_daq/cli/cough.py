@@ -15,7 +15,7 @@ from pathlib import Path
 
 import typer
 
-from .common import ArgumentError, reporting
+from .common import ArgumentError, examples_epilog, reporting
 
 cough_app = typer.Typer(name="cough", no_args_is_help=True,
                         help="Cough detection: synthesize clips, train, evaluate (Table I), "
@@ -47,7 +47,9 @@ def synth(
     print(f"wrote {len(written)} clips to {out}")
 
 
-@cough_app.command("train")
+@cough_app.command("train", epilog=examples_epilog(
+    "aerosafe cough synth --out clips --sources 48",
+    "aerosafe cough train --data clips --out runs/cough"))
 def train(
     data: list[Path] = typer.Option(..., "--data", help=DATA_HELP),
     out: Path = typer.Option(..., "--out", help="The run folder to write (model.json ...)."),
@@ -156,7 +158,9 @@ def evaluate(
         print(f"real coughs {name}: {v['detected']} of {v['files']} files detected")
 
 
-@cough_app.command("detect")
+@cough_app.command("detect", epilog=examples_epilog(
+    "aerosafe cough detect a.wav b.flac --model runs/cough",
+    "aerosafe cough detect a.wav --model runs/cough --json"))
 def detect(
     files: list[Path] = typer.Argument(..., help="WAV/FLAC/OGG recordings (any rate, mono "
                                        "or not)."),

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from ..datatypes import DeviceInfo
@@ -15,7 +16,7 @@ from ..devices.base import DeviceTimeoutError
 from ..devices.registry import DeviceContext, context_for, kind_of, open_device, profile_roles
 from ..errors import AerosafeError
 from ..protocol import load_profile, load_testbed
-from .common import console, reporting
+from .common import console, examples_epilog, parse_duration, reporting
 from .sim import DEFAULT_TESTBED
 
 app = typer.Typer(help="Find and check the lab's devices.", no_args_is_help=True)
@@ -39,11 +40,13 @@ def scan() -> None:
     for column in ("port", "description", "hardware id", "device"):
         table.add_column(column)
     for port in found:
-        table.add_row(port["port"], port["description"], port["hwid"], port["device"])
+        table.add_row(*(escape(port[k]) for k in ("port", "description", "hwid", "device")))
     console.print(table if found else "no serial ports found")
 
 
-@app.command("check")
+@app.command("check", epilog=examples_epilog(
+    "aerosafe devices check protocols/devices/lab.yaml",
+    "aerosafe devices check protocols/devices/lab.yaml --actuate"))
 def check(
     profile: Path = typer.Argument(..., help="Device profile (any subset of roles)."),
     actuate: bool = typer.Option(False, "--actuate", help="Also pulse relays, set the "
@@ -64,12 +67,13 @@ def check(
     if as_json:
         print(json.dumps({"devices": results}, indent=2))
     else:
-        table = Table(title=f"devices of {profile}")
+        table = Table(title=escape(f"devices of {profile}"))
         for column in ("role", "driver", "ok", "detail / error"):
             table.add_column(column)
         for r in results:
             detail = r["error"] or ", ".join(f"{k}={v}" for k, v in r["detail"].items())
-            table.add_row(r["role"], r["driver"], "yes" if r["ok"] else "[red]NO[/]", detail)
+            table.add_row(escape(r["role"]), escape(r["driver"]),
+                          "yes" if r["ok"] else "[red]NO[/]", escape(detail))  # [hw] is text
         console.print(table)
     if not all(r["ok"] for r in results):
         raise typer.Exit(1)
@@ -81,7 +85,8 @@ def nodes(
                                "password from AEROSAFE_MQTT_USERNAME / AEROSAFE_MQTT_PASSWORD."),
     ca_certs: str = typer.Option("", help="TLS: CA bundle that signed the broker's "
                                  "certificate."),
-    wait: float = typer.Option(1.0, help="Seconds to listen for the nodes' statuses."),
+    wait: str = typer.Option("1 s", help="How long to listen for the nodes' statuses: a "
+                             "duration."),
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
     """The ``aerosafe node`` processes a broker knows of: online or not, their devices, and
@@ -90,9 +95,10 @@ def nodes(
         from ..remote.client import NodeLink
         from ..remote.wire import BrokerConfig
 
+        wait_s = parse_duration(wait, "--wait")
         link = NodeLink(BrokerConfig.from_url(broker, ca_certs=ca_certs or None))
         try:
-            time.sleep(max(0.1, wait))  # retained statuses come at once; a late one within
+            time.sleep(max(0.1, wait_s))  # retained statuses come at once; a late one within
             found = []
             for name, node in sorted(link.nodes.items()):
                 row = {"node": name, "state": node.state, "reason": node.reason,
@@ -111,16 +117,17 @@ def nodes(
     if as_json:
         print(json.dumps({"broker": broker, "nodes": found}, indent=2))
     elif not found:
-        console.print(f"no node has said anything on {broker} (start `aerosafe node` on the "
-                      "hosts, with the same broker)")
+        print(f"no node has said anything on {broker} (start `aerosafe node` on the hosts, "
+              "with the same broker)")
     else:
-        table = Table(title=f"nodes on {broker}")
+        table = Table(title=escape(f"nodes on {broker}"))
         for column in ("node", "state", "devices", "round trip", "clock offset"):
             table.add_column(column)
         for r in found:
-            state = r["state"] + (f" ({r['reason']})" if r["reason"] else "")
-            table.add_row(r["node"], state if r["state"] == "online" else f"[red]{state}[/]",
-                          ", ".join(r["devices"]),
+            state = escape(r["state"] + (f" ({r['reason']})" if r["reason"] else ""))
+            table.add_row(escape(r["node"]),
+                          state if r["state"] == "online" else f"[red]{state}[/]",
+                          escape(", ".join(r["devices"])),
                           "" if r["rtt_ms"] is None else f"{r['rtt_ms']:.2f} ms",
                           "" if r["clock_offset_ms"] is None else f"{r['clock_offset_ms']:+.2f} ms")
         console.print(table)

@@ -10,11 +10,14 @@ from pathlib import Path
 
 import typer
 
-from .common import ArgumentError, reporting
+from .common import ArgumentError, examples_epilog, parse_duration, reporting
 
 
 def register(root: typer.Typer) -> None:
-    root.command("node")(node)
+    root.command("node", epilog=examples_epilog(
+        "aerosafe node --profile pi-sensors.yaml --broker mqtt://192.168.1.10:1883 "
+        "--name pi-sensors",
+        "aerosafe node --profile pi-cougher.yaml --grace '10 s'"))(node)
 
 
 def node(
@@ -28,8 +31,8 @@ def node(
                              "name)."),
     testbed: Path | None = typer.Option(None, help="Testbed file, for sim devices and to "
                                         "expand sensors \"*\"."),
-    grace: float = typer.Option(5.0, help="Seconds without the broker before this node "
-                                "switches its relays off by itself."),
+    grace: str = typer.Option("5 s", help="How long without the broker before this node "
+                              "switches its relays off by itself: a duration."),
     seed: int = typer.Option(0, help="Seed of the simulated testbed (sim devices)."),
     ca_certs: str = typer.Option("", help="TLS: CA bundle that signed the broker's "
                                  "certificate."),
@@ -39,15 +42,16 @@ def node(
                                       "name (test rigs only)."),
 ) -> None:
     """Open this host's devices and serve them through the broker until Ctrl-C or SIGTERM;
-    relays off then, and whenever the broker is gone for --grace seconds."""
+    relays off then, and whenever the broker is gone for --grace."""
     with reporting():
         from ..devices.registry import context_for, open_device, profile_roles
         from ..protocol import load_profile, load_testbed
         from ..remote.node import NodeServer
         from ..remote.wire import BrokerConfig
 
-        if not 0 < grace <= 600:
-            raise ArgumentError(f"--grace {grace:g}: use more than 0 and at most 600 s")
+        grace_s = parse_duration(grace, "--grace")
+        if not 0 < grace_s <= 600:
+            raise ArgumentError(f"--grace {grace_s:g} s: use more than 0 and at most 600 s")
         bed = load_testbed(testbed) if testbed is not None else None
         prof = load_profile(profile, bed)
         remote = [role for role, entry in profile_roles(prof) if entry.driver == "node"]
@@ -75,7 +79,7 @@ def node(
         with contextlib.ExitStack() as stack:
             opened = {role: stack.enter_context(open_device(role, entry, context))
                       for role, entry in roles}
-            server = NodeServer(name or prof.name, opened, config, grace_s=grace,
+            server = NodeServer(name or prof.name, opened, config, grace_s=grace_s,
                                 clock=context.clock, silent_limits=limits,
                                 log=lambda line: print(line, flush=True))
             server.start()

@@ -10,9 +10,17 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from .common import ArgumentError, console, parse_cell, parse_cough, reporting
+from .common import (
+    ArgumentError,
+    console,
+    examples_epilog,
+    parse_cell,
+    parse_cough,
+    parse_duration,
+    reporting,
+)
 
-DEFAULT_TESTBED = Path("protocols/testbeds/chamber-3x3.yaml")
+DEFAULT_TESTBED = Path("chamber-3x3")  # the shipped testbed, by name (aerosafe_daq.examples)
 MODEL_HELP = "A run folder written by aerosafe train --out."
 TESTBED_HELP = ("The testbed file (furniture, outlets, accessible cells, occupied cells) the model "
                 "was trained on.")
@@ -24,7 +32,11 @@ EXPOSURE_TOLERANCE_HELP = ("Tau of the exposure objective, a fraction of the low
 
 def register(root: typer.Typer) -> None:
     """``place`` on the root; ``placement`` under the ``evaluate`` group (made if missing)."""
-    root.command("place")(place)
+    root.command("place", epilog=examples_epilog(
+        "aerosafe place --model runs/compartment --cough-cell 0,0 --orientation N "
+        "--purifier-at 2,2 --ac low",
+        "aerosafe place --model runs/compartment --cough-cell 1,1 --orientation E "
+        "--objective exposure --tolerance '10 s'"))(place)
     for info in root.registered_groups:
         group = info.typer_instance
         if "evaluate" in (info.name, group.info.name):
@@ -45,8 +57,8 @@ def place(
     ac: str = typer.Option("off", help="off, or a fan level of the testbed's AC (low, high)."),
     ac_location: str | None = typer.Option(None, help="Where the AC stands (default: the "
                                            "testbed's)."),
-    tolerance: float = typer.Option(5.0, help="Tau, s: cells this close to the best count as "
-                                    "best (the mrt objective)."),
+    tolerance: str = typer.Option("5 s", help="Tau, a duration: cells this close to the best "
+                                  "count as best (the mrt objective)."),
     objective: str = typer.Option("mrt", help=OBJECTIVE_HELP),
     exposure_tolerance: float = typer.Option(0.05, help=EXPOSURE_TOLERANCE_HELP),
     fan: int | None = typer.Option(None, help="Purifier fan level (default: the top one)."),
@@ -57,7 +69,8 @@ def place(
     """Algorithm 1 for one cough: the predicted residence time (or exposure) with the purifier
     at each cell, and the cell chosen."""
     with reporting():
-        placer, bed = _placer(model, testbed, tolerance, objective, exposure_tolerance)
+        placer, bed = _placer(model, testbed, parse_duration(tolerance, "--tolerance"),
+                             objective, exposure_tolerance)
         situation = _situation(bed, placer, cough_cell, orientation, purifier_at, ac,
                                ac_location, fan, layout)
         decision = placer.decide(situation)
@@ -83,7 +96,8 @@ def evaluate_placement(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON only."),
     out: Path = typer.Option(Path("evaluation"), help="Folder for the box plot (PNG) and the "
                              "per-scenario results (JSON)."),
-    tolerance: float = typer.Option(5.0, help="Algorithm 1's tau, s (the mrt objective)."),
+    tolerance: str = typer.Option("5 s", help="Algorithm 1's tau, a duration (the mrt "
+                                  "objective)."),
     objective: str = typer.Option("mrt", help=OBJECTIVE_HELP),
     exposure_tolerance: float = typer.Option(0.05, help=EXPOSURE_TOLERANCE_HELP),
     resolution: float = typer.Option(0.1, help="Sim voxel size, m (0.2: about 4x faster, a "
@@ -113,7 +127,8 @@ def evaluate_placement(
             raise ArgumentError(f"--coughs {coughs}: use 1 or 3")
         if scenarios < 1 or jobs < 1:
             raise ArgumentError("--scenarios and --jobs must be 1 or more")
-        placer, bed = _placer(model, testbed, tolerance, objective, exposure_tolerance)
+        placer, bed = _placer(model, testbed, parse_duration(tolerance, "--tolerance"),
+                             objective, exposure_tolerance)
         bed = _twin_of(bed, calibration, aerosol)
         placer.testbed = bed
         settings = SimSettings(resolution_m=resolution, truth=truth, travel=travel)
@@ -192,10 +207,9 @@ def _situation(bed, placer, cough_cell: str, orientation: str, purifier_at: str 
         reason = bed.why_inaccessible(here, layout)
         if reason:
             raise ArgumentError(f"--purifier-at: {reason}")
-    power = ac != "off"
-    if power and (bed.ac is None or ac not in bed.ac.fans):
-        levels = ", ".join(["off", *(bed.ac.fans if bed.ac else [])])
-        raise ArgumentError(f"--ac {ac!r}: use one of {levels}")
+    from .sim import ac_level
+
+    power = ac_level(bed, ac) is not None
     if ac_location is not None and (bed.ac is None or ac_location not in bed.ac.locations):
         raise ArgumentError(f"--ac-location {ac_location!r}: use one of "
                             f"{', '.join(bed.ac.locations) if bed.ac else '(no AC)'}")

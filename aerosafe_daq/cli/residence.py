@@ -12,9 +12,10 @@ import sys
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
-from .common import ArgumentError, console, reporting
+from .common import ArgumentError, console, examples_epilog, reporting
 
 RESIDENCE_NAME = "residence.parquet"
 MASS_FIELDS = ("pm1_0", "pm2_5", "pm4_0", "pm10")
@@ -23,7 +24,9 @@ _CELLS = (("baseline", 1), ("noise", 2), ("peak", 1), ("t_peak_s", 0), ("mrt_s",
 
 
 def register(root: typer.Typer) -> None:
-    root.command("analyze")(analyze)
+    root.command("analyze", epilog=examples_epilog(
+        "aerosafe analyze datasets/qs",
+        "aerosafe analyze logs/office    # a folder of per-sensor .edf/.csv logs"))(analyze)
     root.command("cadr")(cadr)
     root.command("report")(report)
 
@@ -82,12 +85,12 @@ def _print_tables(result, size: str) -> None:
             table.add_column(name, justify="left" if name == "sensor" else "right")
         for r in rows.itertuples():
             cells = [fmt_number(getattr(r, field), digits) for field, digits in _CELLS]
-            table.add_row(str(r.sensor), *cells, "yes" if r.returned else "no")
+            table.add_row(escape(str(r.sensor)), *cells, "yes" if r.returned else "no")
         console.print(table)
         notes = rows[rows.reason != ""].groupby("reason", sort=False)["sensor"]
         for why, sensors in notes:
             console.print(f"  not returned, {', '.join(map(str, sensors))}: {why}",
-                          highlight=False, soft_wrap=True)
+                          highlight=False, soft_wrap=True, markup=False)
 
 
 def _exists(path: Path) -> None:

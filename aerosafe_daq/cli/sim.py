@@ -8,14 +8,22 @@ from pathlib import Path
 import typer
 
 from ..catalog import PURIFIERS
+from ..extras import need
 from ..protocol import load_testbed
 from ..protocol.plan import AcState, CoughSequence, PurifierState, SettleRule, Trial
 from ..protocol.testbed import Testbed
-from .common import ArgumentError, parse_cell, parse_cough, reporting
+from .common import (
+    ArgumentError,
+    examples_epilog,
+    parse_cell,
+    parse_cough,
+    parse_duration,
+    reporting,
+)
 
 app = typer.Typer(help="The simulated testbed on its own.", no_args_is_help=True)
 
-DEFAULT_TESTBED = Path("protocols/testbeds/chamber-3x3.yaml")
+DEFAULT_TESTBED = Path("chamber-3x3")  # the shipped testbed, by name (aerosafe_daq.examples)
 
 
 def register(root: typer.Typer) -> None:
@@ -25,16 +33,21 @@ def register(root: typer.Typer) -> None:
     root.add_typer(app, name="sim")
 
 
-@app.command("trial")
+@app.command("trial", epilog=examples_epilog(
+    "aerosafe sim trial --cough-cell 1,1 --orientation N --ac low --purifier 0,1:3 "
+    "--out trial.parquet --plot trial.png",
+    "aerosafe sim trial --cough-cell 0,1 --orientation E --baseline '1 min' --record '10 min' "
+    "--out t.parquet"))
 def trial(
     cough_cell: str = typer.Option(..., help="Cell of the cougher: ROW,COL."),
     orientation: str = typer.Option(..., help="Heading of the cough: N, E, S or W."),
     out: Path = typer.Option(..., help="PM table to write (Parquet)."),
-    ac: str = typer.Option("off", help="off, or on:LEVEL (a fan level of the testbed's AC)."),
+    ac: str = typer.Option("off", help="off, or a fan level of the testbed's AC (low, high)."),
     purifier: str = typer.Option("", help="ROW,COL:FAN to run the purifier there."),
     purifier_model: str = typer.Option("core-200s", help=f"One of {', '.join(PURIFIERS)}."),
-    baseline: float = typer.Option(120.0, help="Seconds recorded before the cough."),
-    record: float = typer.Option(900.0, help="Seconds recorded from the cough."),
+    baseline: str = typer.Option("2 min", help="Recorded before the cough: a duration "
+                                 "('120 s', '2 min')."),
+    record: str = typer.Option("15 min", help="Recorded from the cough: a duration."),
     testbed: Path = typer.Option(DEFAULT_TESTBED, help="Testbed file."),
     layout: str = typer.Option("base", help="Furniture layout of the testbed."),
     resolution: float = typer.Option(0.1, help="Voxel size (m)."),
@@ -43,17 +56,22 @@ def trial(
         None, help="fog, salt, respiratory or an aerosol YAML file (default: the testbed's)."),
     calibration: Path | None = typer.Option(
         None, help="Twin calibration file (aerosafe sim calibrate; default: the testbed's)."),
-    fog: float = typer.Option(3.0, help="Seconds the fog machine (or nebuliser) loads the "
-                              "release: its mass."),
+    fog: str = typer.Option("3 s", help="How long the fog machine (or nebuliser) loads the "
+                            "release, its mass: a duration."),
     plot: Path | None = typer.Option(None, help="Also draw the sensors' PM2.5 (PNG)."),
 ) -> None:
     """Simulate one trial and write its PM table: a row per sensor per second."""
     with reporting():
+        fog_s = parse_duration(fog, "--fog")
+        baseline_s, record_s = parse_duration(baseline, "--baseline"), parse_duration(
+            record, "--record")
+        if plot is not None:  # before simulating: the figure would fail only after it
+            need("matplotlib", "plot", "sim trial --plot")
         bed = load_testbed(testbed)
-        if not 0 < fog <= 600:
-            raise ArgumentError(f"--fog {fog:g} s: use more than 0 and at most 600 s")
+        if not 0 < fog_s <= 600:
+            raise ArgumentError(f"--fog {fog_s:g} s: use more than 0 and at most 600 s")
         conditions = _conditions(bed, cough_cell, orientation, ac, purifier, purifier_model,
-                                 baseline, record, layout, fog)
+                                 baseline_s, record_s, layout, fog_s)
         if not 0.02 <= resolution <= 0.5:
             raise ArgumentError(f"--resolution {resolution} m: use 0.02 to 0.5 m")
         if calibration is not None and not calibration.is_file():
@@ -119,16 +137,27 @@ def _conditions(bed: Testbed, cough_cell: str, orientation: str, ac: str, purifi
 
 
 def _ac(bed: Testbed, text: str) -> AcState:
-    if text == "off":
+    fan = ac_level(bed, text)
+    if fan is None:
         return AcState(False)
-    power, _, fan = text.partition(":")
-    if power != "on" or not fan:
-        raise ArgumentError(f"--ac {text!r}: write off or on:LEVEL")
-    if bed.ac is None:
-        raise ArgumentError(f"--ac: testbed {bed.name!r} has no AC unit")
-    if fan not in bed.ac.fans:
-        raise ArgumentError(f"--ac: fan level {fan!r} is not one of {', '.join(bed.ac.fans)}")
     return AcState(True, fan, bed.ac.default_location, bed.ac.fans[fan])
+
+
+def ac_level(bed: Testbed, text: str) -> str | None:
+    """The AC fan level of ``--ac`` (``None``: off), as ``sim trial`` and ``place`` take it:
+    ``off`` or a level of the testbed's AC (``low``); ``on:low`` is refused, saying so."""
+    if text == "off":
+        return None
+    levels = ", ".join(["off", *(bed.ac.fans if bed.ac else [])])
+    power, colon, fan = text.partition(":")
+    if colon and power == "on" and fan:
+        raise ArgumentError(f"--ac {text!r}: write the fan level alone, --ac {fan} "
+                            f"(one of {levels})")
+    if bed.ac is None:
+        raise ArgumentError(f"--ac: testbed {bed.name!r} has no AC unit (use off)")
+    if text not in bed.ac.fans:
+        raise ArgumentError(f"--ac {text!r}: use one of {levels}")
+    return text
 
 
 def _purifier(bed: Testbed, text: str, model_name: str, cough: tuple[int, int],

@@ -7,18 +7,24 @@ serves the web viewer on 127.0.0.1 until Ctrl-C.
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import threading
 from pathlib import Path
 
 import typer
 
-from .common import ArgumentError, reporting
+from .common import ArgumentError, examples_epilog, reporting
 
 BIG_BYTES = 250e6
 """Above this, ``view`` suggests looking at one trial at a time."""
 
 
 def register(root: typer.Typer) -> None:
-    root.command("view")(view)
+    root.command("view", epilog=examples_epilog(
+        "aerosafe view datasets/qs",
+        "aerosafe view datasets/qs --trial 0",
+        "aerosafe view datasets/qs --web    # the web viewer; Ctrl-C stops it"))(view)
 
 
 def view(
@@ -57,15 +63,35 @@ def view(
                   f"or, on a machine without a display: aerosafe view {session_dir} --web")
 
 
+class _Stopped(Exception):
+    """SIGTERM or SIGHUP while the web viewer serves."""
+
+
 def _serve(viewer, path: Path) -> None:
+    """The web viewer until Ctrl-C, SIGTERM or SIGHUP (a closed terminal, systemd): each
+    stops the viewer's web and data servers, so nothing is left listening on their ports."""
     process, url, _ = viewer.serve_web(path)
     print(f"web viewer at {url} (Ctrl-C to stop)", flush=True)
+
+    def stop(signum, frame):
+        raise _Stopped(signum)
+
+    ending = [signal.SIGTERM, *([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])]
+    main = threading.current_thread() is threading.main_thread()
+    before = {s: signal.signal(s, stop) for s in ending} if main else {}
     try:
         code = process.wait()
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, _Stopped):
         process.terminate()
-        process.wait(timeout=10)
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
         return
+    finally:
+        for number, handler in before.items():
+            signal.signal(number, handler)
     if code:
         raise viewer.ViewerError(f"the Rerun web viewer stopped (exit {code}); is another "
                                  "one using its ports?")

@@ -230,8 +230,8 @@ def test_sim_calibrate_cli_on_a_recorded_session_writes_a_usable_file(tmp_path):
         body["parameters"]["natural_mixing_m_s"], rel=1e-5)  # the file keeps 6 digits
     assert out.with_suffix(".png").stat().st_size > 10_000
     trial_out = tmp_path / "trial.parquet"
-    main(["sim", "trial", "--cough-cell", "1,1", "--orientation", "N", "--record", "60",
-          "--baseline", "10", "--calibration", str(out), "--out", str(trial_out)])
+    main(["sim", "trial", "--cough-cell", "1,1", "--orientation", "N", "--record", "60 s",
+          "--baseline", "10 s", "--calibration", str(out), "--out", str(trial_out)])
     assert trial_out.exists()
 
 

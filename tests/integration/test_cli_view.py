@@ -214,3 +214,47 @@ def test_report_adds_a_session_overview_page_with_its_figures(session, tmp_path)
         assert "overview/layout.png" in text and "overview/residence-map.png" in text
         assert "cough [0,1] E" in text and "purifier [2,2] f2" in text
     assert page.startswith("<!doctype html>") and page.count("<tr>") == 3  # head + 2 trials
+
+
+@pytest.mark.parametrize("signum", ["SIGTERM", "SIGHUP"])
+def test_view_web_stops_its_servers_on_sigterm_and_sighup(session, signum):
+    """``aerosafe view --web`` as a service manager or a closed terminal ends it: the web and
+    data servers go with it, nothing is left listening on their ports."""
+    import re
+    import signal
+    import socket
+    import subprocess
+    import time
+
+    pytest.importorskip("rerun_cli")
+    child = subprocess.Popen([sys.executable, "-m", "aerosafe_daq", "view", str(session),
+                              "--web"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True)
+    try:
+        lines = []
+        for line in child.stdout:
+            lines.append(line)
+            if "web viewer at" in line:
+                break
+        found = re.search(r"http://127\.0\.0\.1:(\d+)/.*%3A(\d+)%2Fproxy", "".join(lines))
+        assert found, "".join(lines)
+        ports = [int(found[1]), int(found[2])]
+
+        def listening(port: int) -> bool:
+            with socket.socket() as s:
+                return s.connect_ex(("127.0.0.1", port)) == 0
+
+        deadline = time.monotonic() + 30
+        while not all(map(listening, ports)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert all(map(listening, ports)), ports
+        child.send_signal(getattr(signal, signum))
+        assert child.wait(timeout=15) == 0
+        deadline = time.monotonic() + 5
+        while any(map(listening, ports)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(map(listening, ports)), f"still listening on {ports}"
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()

@@ -53,6 +53,31 @@ def test_check_exits_1_and_names_the_device_that_failed(lab):
 def test_scan_identifies_an_sps30_by_its_product_type():
     with Sps30ShdlcEmulator(serial="EMU42") as sensor:
         assert identify(sensor.port) == "SPS30 EMU42"
-    assert identify("/dev/null") == ""
+    assert identify("/dev/null").startswith("cannot open")
     result = runner.invoke(app, ["devices", "scan"])
     assert result.exit_code == 0, result.output
+
+
+def test_check_prints_brackets_in_errors_as_written(lab):
+    """Rich markup must not eat ``[hw]`` from an install hint or a port a profile names."""
+    profile = lab.write("devices/odd.yaml", """
+    name: odd
+    cougher:
+      fog: {driver: relay-lcus, port: "/dev/no-such-board[hw]", channel: 1}
+    """)
+    result = runner.invoke(app, ["devices", "check", str(profile)], terminal_width=200)
+    assert result.exit_code == 1
+    assert "/dev/no-such-board[hw]" in result.output
+
+
+def test_scan_says_per_port_what_happened_and_keeps_driver_logs_off_stderr(capfd):
+    import os
+
+    main, silent = os.openpty()  # a serial port where nothing answers
+    try:
+        assert identify(os.ttyname(silent)) == "no SPS30 answered"
+    finally:
+        os.close(main)
+        os.close(silent)
+    assert identify("/dev/null").startswith("cannot open (")
+    assert capfd.readouterr().err == ""  # no "ShdlcSerialPort timed out" from the driver

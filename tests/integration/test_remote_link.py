@@ -575,11 +575,11 @@ def test_devices_nodes_lists_what_the_broker_knows_with_round_trips(broker, rig)
     from aerosafe_daq.cli import app
 
     runner = CliRunner()
-    empty = runner.invoke(app, ["devices", "nodes", "--broker", broker.url, "--wait", "0.3"])
+    empty = runner.invoke(app, ["devices", "nodes", "--broker", broker.url, "--wait", "0.3 s"])
     assert empty.exit_code == 1 and "no node has said anything" in empty.output
     rig.serve(broker, {"cougher.fog": FakeRelay("cougher.fog")}, name="pi-relays")
     rig.serve(broker, {"cougher.rover": FakeRover()}, name="pi-rover").close()  # says offline
-    result = runner.invoke(app, ["devices", "nodes", "--broker", broker.url, "--wait", "0.5",
+    result = runner.invoke(app, ["devices", "nodes", "--broker", broker.url, "--wait", "0.5 s",
                                  "--json"])
     assert result.exit_code == 0, result.output
     rows = {r["node"]: r for r in json.loads(result.output)["nodes"]}

@@ -306,10 +306,10 @@ def test_the_robwiss_chamber_from_the_cli_with_salt_gives_the_core_400s_cadr(tmp
     runner = CliRunner()
     chamber = str(DATA / "testbeds" / "robwiss-chamber.yaml")
     common = ["sim", "trial", "--testbed", chamber, "--cough-cell", "1,0", "--orientation",
-              "E", "--ac", "on:on", "--aerosol", "salt", "--fog", "25", "--baseline", "60"]
+              "E", "--ac", "on", "--aerosol", "salt", "--fog", "25 s", "--baseline", "60 s"]
     natural, cleaned = tmp_path / "natural.parquet", tmp_path / "with.parquet"
-    for args in ([*common, "--record", "4500", "--out", str(natural)],
-                 [*common, "--record", "600", "--purifier", "0,1:4", "--purifier-model",
+    for args in ([*common, "--record", "4500 s", "--out", str(natural)],
+                 [*common, "--record", "600 s", "--purifier", "0,1:4", "--purifier-model",
                   "core-400s", "--out", str(cleaned)]):
         result = runner.invoke(app, args)
         assert result.exit_code == 0, result.output
