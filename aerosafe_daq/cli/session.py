@@ -8,11 +8,13 @@ from pathlib import Path
 import typer
 
 from ..errors import AerosafeError
-from .common import reporting
+from .common import examples_epilog, reporting
 
 
 def register(root: typer.Typer) -> None:
-    root.command("recover")(recover)
+    root.command("recover", epilog=examples_epilog(
+        "aerosafe recover datasets/qs    # after a kill: salvage the MCAP, rebuild the tables",
+        "aerosafe run --resume datasets/qs    # then run the trials left"))(recover)
 
 
 def recover(session: Path = typer.Argument(..., help="The session folder.")) -> None:
