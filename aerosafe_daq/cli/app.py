@@ -8,6 +8,7 @@ from .. import __version__
 from . import agent as agent_commands
 from . import cough as cough_commands
 from . import devices as devices_commands
+from . import init as init_commands
 from . import models as models_commands
 from . import node as node_commands
 from . import placement as placement_commands
@@ -17,7 +18,7 @@ from . import run as run_commands
 from . import session as session_commands
 from . import sim as sim_commands
 from . import view as view_commands
-from .common import HELP_MARKUP, state
+from .common import EXIT_USAGE, HELP_MARKUP, print_error, state
 
 app = typer.Typer(
     name="aerosafe",
@@ -44,6 +45,7 @@ def root(
     state["debug"] = debug
 
 
+init_commands.register(app)
 plan_commands.register(app)
 run_commands.register(app)
 sim_commands.register(app)
@@ -59,4 +61,15 @@ cough_commands.register(app)
 
 
 def main() -> None:
-    app()
+    """The ``aerosafe`` command. A light install (the core, or ``[node]`` on a Pi) lacks the
+    workstation's libraries; a command that needs one says which extra brings it, in one line."""
+    from ..extras import missing_extra
+
+    try:
+        app()
+    except ImportError as exc:
+        error = missing_extra(exc)
+        if error is None or state["debug"]:
+            raise
+        print_error(error)
+        raise SystemExit(EXIT_USAGE) from None

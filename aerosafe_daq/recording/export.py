@@ -8,7 +8,6 @@ import json
 import os
 import platform
 import socket
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -212,15 +211,12 @@ def scrub_secrets(obj: Any) -> Any:
     return clean(obj)
 
 
-def software_versions() -> dict[str, str | None]:
-    """Versions of this package, Python and the libraries a recording depends on."""
-    out: dict[str, str | None] = {"python": platform.python_version()}
-    for dist in ("aerosafe-daq", "mcap", "pyarrow", "pandas", "numpy", "pydantic", "lz4"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = None
-    return out
+def software_versions() -> dict[str, Any]:
+    """This package's version and commit, Python and every library the data depends on
+    (:func:`aerosafe_daq.provenance.software`)."""
+    from ..provenance import software
+
+    return software()
 
 
 def session_meta(session: str, given: dict[str, Any], *, start_ns: int | None = None,

@@ -183,11 +183,13 @@ class Recorder:
         except (OSError, ValueError):
             return self.meta
         runs = list(first.get("runs") or [{"start": first.get("start"),
-                                           "clock": first.get("clock")}])
+                                           "clock": first.get("clock"),
+                                           "software": first.get("software")}])
         runs.append({"start": self.meta["start"], "start_ns": start_ns,
-                     "clock": self.meta.get("clock"), "resume": True})
-        return session_meta(self.session_id, {**first, "runs": runs, "end": None,
-                                              "software": self.meta["software"]})
+                     "clock": self.meta.get("clock"), "resume": True,
+                     "software": self.meta["software"]})
+        # the top-level software stays the first run's; each run keeps its own in runs[]
+        return session_meta(self.session_id, {**first, "runs": runs, "end": None})
 
     # -- time ------------------------------------------------------------------------------
     def epoch_ns(self, host_ns: int) -> int:

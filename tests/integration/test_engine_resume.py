@@ -132,15 +132,19 @@ def test_sigkill_mid_trial_then_recover_then_resume_finishes_without_repeats(pro
     assert len(meta["runs"]) == 2 and meta["end"] is not None
 
 
-def test_sigterm_ends_the_trial_with_relays_off_and_a_finished_recording(protocol, tmp_path):
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP", "SIGQUIT"])
+def test_an_ending_signal_ends_the_trial_with_relays_off_and_a_finished_recording(
+        protocol, tmp_path, signame):
+    """SIGTERM (a service stopping), SIGHUP (the terminal closed, the SSH session dropped),
+    SIGQUIT (Ctrl-\\): each ends the run at once with the relays off."""
     session = tmp_path / "session"
     child = _start(str(protocol), "--out", str(session), "--clock", "real")
     _wait_for(session, 0, "trial_start")
     time.sleep(2.6)  # the fog is on from 2.0 s to 2.5 s, the valve from 2.5 s to 3.0 s
-    child.send_signal(signal.SIGTERM)
+    child.send_signal(getattr(signal, signame))
     output, _ = child.communicate(timeout=30)
     assert child.returncode == 1, output
-    assert "ended by SIGTERM" in output and f"aerosafe run --resume {session}" in output
+    assert f"ended by {signame}" in output and f"aerosafe run --resume {session}" in output
     with open(session / "recording.mcap", "rb") as f:
         assert make_reader(f).get_summary() is not None  # finished, not torn
     recorded = Session(session)

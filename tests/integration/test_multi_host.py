@@ -68,11 +68,11 @@ def lab_hosts(tmp_path, broker):
                         for role in ("rover", "fog", "compressor")},
             "ac": {"driver": "sim"}})
         args = ("--testbed", str(TESTBED), "--grace", f"{GRACE_S:g} s")
-        # both nodes run as the light node install would: no pandas, pyarrow, scipy, torch
+        # the sensors' node runs as the node install would (no pandas, pyarrow, scipy, torch);
+        # the cougher's serves a sim rover, which needs the twin (scipy): the full install
         nodes = {"pi-sensors": NodeProcess("pi-sensors", pi_sensors, broker.url, *args,
                                            light=True),
-                 "pi-cougher": NodeProcess("pi-cougher", pi_cougher, broker.url, *args,
-                                           light=True)}
+                 "pi-cougher": NodeProcess("pi-cougher", pi_cougher, broker.url, *args)}
         try:
             for node in nodes.values():
                 node.start()

@@ -75,7 +75,7 @@ def test_resume_refuses_a_protocol_changed_since(tiny, tmp_path):
 @pytest.mark.parametrize(("args", "message"), [
     (["--clock", "fast"], "--clock 'fast': use one of auto, sim, real"),
     (["--resume", "X", "P.yaml"], "--resume takes the session folder only"),
-    ([], "name a protocol file (or --resume SESSION)"),
+    ([], "name a protocol file or a shipped protocol (or --resume SESSION)"),
 ])
 def test_bad_arguments_are_one_line_errors(args, message):
     result = invoke(*args)
