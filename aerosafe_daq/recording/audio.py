@@ -202,7 +202,8 @@ def export_audio(session_dir: str | Path,
                  primary_mic: str | None = None) -> list[Path]:
     """Rebuild the session's FLAC files from ``(topic, trial, data)`` audio messages.
 
-    ``data`` is an ``/audio/<mic>`` message as :func:`~.schema.encode_audio` wrote it; other
+    ``data`` is an ``/audio/<mic>`` message as :func:`~.schema.encode_audio` wrote it (a
+    foxglove.RawAudio, or an older recording's ``x-aerosafe-pcm`` one); other
     topics and messages with ``trial`` None are skipped. Give the messages in log-time order:
     a trial's file is finished when a message of another trial comes, and a trial that comes
     back later is a new attempt whose file replaces the earlier one. Every file that can be
