@@ -1,11 +1,11 @@
 """How heavy an install is: the node install (`[node]`, a Pi serving SPS30s and relays) against
 the workstation (`[lab]`, which holds what the core install held before the split).
 
-Each is installed from this checkout into a fresh virtual environment with pip (from the
-package index pip is configured with), timed, and measured on disk (the environment's folder,
-pip's cache excluded). Then the node environment runs `aerosafe node --help` and imports the
-modules a node uses, to show it works with what it has, and lists which heavy libraries it
-lacks. Prints one JSON object.
+Each is installed from this checkout's wheel (built once) into a fresh virtual environment with
+pip (its dependencies from the package index pip is configured with), timed, and measured on
+disk (the environment's folder, pip's cache excluded). Then the node environment runs
+`aerosafe node --help` and imports the modules a node uses, to show it works with what it
+has, and lists which heavy libraries it lacks. Prints one JSON object.
 
     python benchmarks/bench_install.py [--keep DIR]
 """
@@ -38,7 +38,16 @@ def _size_mb(folder: Path) -> float:
     return round(total / 1e6, 1)
 
 
-def install(extra: str, where: Path) -> dict:
+def build_wheel(where: Path) -> Path:
+    """This checkout as the wheel users install (built once, with pip's build isolation)."""
+    out = where / "wheel"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps",
+                    "--wheel-dir", str(out), str(REPO)], check=True)
+    (wheel,) = out.glob("aerosafe_daq-*.whl")
+    return wheel
+
+
+def install(extra: str, where: Path, wheel: Path) -> dict:
     venv = where / extra
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     pip = [str(venv / "bin" / "python"), "-m", "pip"]
@@ -46,7 +55,7 @@ def install(extra: str, where: Path) -> dict:
     base = _size_mb(venv)
     env = {**os.environ, "PIP_NO_CACHE_DIR": "1"}
     start = time.perf_counter()
-    subprocess.run([*pip, "install", "--quiet", f"{REPO}[{extra}]"], check=True, env=env)
+    subprocess.run([*pip, "install", "--quiet", f"{wheel}[{extra}]"], check=True, env=env)
     seconds = time.perf_counter() - start
     have = subprocess.run([str(venv / "bin" / "python"), "-c",
                            "import importlib.util, json; print(json.dumps([m for m in "
@@ -63,7 +72,8 @@ def main() -> None:
     where = args.keep or Path(tempfile.mkdtemp(prefix="aerosafe-install-"))
     where.mkdir(parents=True, exist_ok=True)
     try:
-        node, lab = install("node", where), install("lab", where)
+        wheel = build_wheel(where)
+        node, lab = install("node", where, wheel), install("lab", where, wheel)
         python = str(node["venv"] / "bin" / "python")
         works = subprocess.run([str(node["venv"] / "bin" / "aerosafe"), "node", "--help"],
                                capture_output=True, text=True).returncode == 0
