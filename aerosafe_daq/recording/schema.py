@@ -346,8 +346,25 @@ def upgrade(schema_name: str | None, message_encoding: str, data: bytes,
 
 
 def to_json(obj: Any) -> bytes:
-    """Compact JSON bytes of a message (non-JSON values as their text)."""
-    return json.dumps(obj, separators=(",", ":"), default=str).encode()
+    """Compact, strict JSON bytes of a message (non-JSON values as their text).
+
+    NaN and infinities are written as ``null``: they are not JSON, and Foxglove (any strict
+    parser) refuses a message holding them. Our readers take ``null`` back as NaN."""
+    try:
+        return json.dumps(obj, separators=(",", ":"), default=str, allow_nan=False).encode()
+    except ValueError:  # a non-finite number somewhere (a sensor's NaN)
+        return json.dumps(_finite(obj), separators=(",", ":"), default=str,
+                          allow_nan=False).encode()
+
+
+def _finite(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def session_metadata(meta: dict[str, Any]) -> dict[str, str]:

@@ -207,6 +207,28 @@ def test_real_clock_times_fall_in_the_wall_clock_window_and_stamps_stay_monotoni
     assert seen == 4
 
 
+def _strict(text: bytes):
+    def refuse(name: str):
+        raise ValueError(f"{name} is not JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_a_reading_with_nan_is_strict_json_and_reads_back_as_nan(tmp_path):
+    """NaN is not JSON (RFC 8259): Foxglove refuses the message. It is written as null."""
+    nan, inf = float("nan"), float("inf")
+    with Recorder(tmp_path / "s", clock=SimClock(start_ns=10**9)) as rec:
+        rec.pm("pm-00", PmSample.from_values((1.0, nan, 3.0, inf, 5, 6, 7, 8, 9, 0.5), 10**9))
+        rec.event("engine", "note", {"mrt_s": nan})
+    bodies = {channel.topic: _strict(message.data)
+              for _schema, channel, message in raw_messages(tmp_path / "s" / "recording.mcap")}
+    assert bodies["/pm/pm-00"]["pm2_5"] is None and bodies["/pm/pm-00"]["pm10"] is None
+    assert bodies["/pm/pm-00"]["pm1_0"] == 1.0
+    assert bodies["/events"]["value"] == {"mrt_s": None}
+    (reading,) = [m.data for m in Session(tmp_path / "s").messages("/pm/pm-00")]
+    assert reading["pm1_0"] == 1.0 and reading["pm2_5"] is None
+
+
 def test_session_json_is_the_session_metadata_record_and_the_profile_is_set(sim_session):
     folder, _, _ = sim_session
     with open(folder / "recording.mcap", "rb") as f:
