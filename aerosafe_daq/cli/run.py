@@ -24,8 +24,8 @@ CLOCKS = runner.CLOCKS
 
 def register(root: typer.Typer) -> None:
     root.command("run", epilog=examples_epilog(
-        "aerosafe run protocols/quickstart.yaml --out datasets/qs",
-        "aerosafe run protocols/quickstart.yaml --clock real --view",
+        "aerosafe run quickstart --out datasets/qs      # a shipped protocol, by name",
+        "aerosafe run mylab/protocols/grid-sweep.yaml --clock real --view",
         "aerosafe run --resume datasets/qs"))(run)
 
 
