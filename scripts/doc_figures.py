@@ -6,8 +6,10 @@ code (the quickstart protocol on the simulated testbed and its residence analysi
 15 s) and rewrites TEXT in place; ``--check`` rewrites nothing, lists the stale figures and
 exits 1 if any is. A marker with a name the script does not know is an error.
 
-The expensive results (Tables I, II and III, the placement figure) are not made here: the
-docs name the analysis/ script that writes each into analysis/results/.
+Without ``--check`` it also redraws the images drawn from the same run (:data:`IMAGES`; a PNG's
+bytes depend on the matplotlib version, so ``--check`` does not compare them). The expensive
+results (Tables I, II and III, the placement figure) are not made here: the docs name the
+analysis/ script that writes each into analysis/results/.
 
     .venv/bin/python scripts/doc_figures.py            # rewrite the stale figures
     .venv/bin/python scripts/doc_figures.py --check    # exit 1 and list them
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import functools
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -122,6 +125,21 @@ FIGURES: dict[str, Callable[[], str]] = {
 }
 
 
+def residence_trial_png() -> Path:
+    """``aerosafe report``'s figure of the quickstart's trial 0."""
+    out = quickstart().parent / "report"
+    aerosafe = Path(sys.executable).parent / "aerosafe"
+    subprocess.run([str(aerosafe), "report", str(quickstart()), "--out", str(out)], check=True,
+                   stdout=subprocess.DEVNULL)
+    return out / "trial-0000.png"
+
+
+IMAGES: dict[str, Callable[[], Path]] = {
+    "docs/images/residence-trial.png": residence_trial_png,
+}
+"""Images in the docs, by path, and how each is drawn."""
+
+
 def stale(paths: list[Path]) -> list[tuple[Path, int, str, str, str]]:
     """(file, line, name, text in the doc, text computed) of every figure that differs."""
     out = []
@@ -160,6 +178,9 @@ def main(argv: list[str] | None = None) -> int:
     for path in sorted({f[0] for f in found}):
         rewrite(path)
     print(f"rewrote {len(found)} figure(s)" if found else "every figure is up to date")
+    for target, draw in IMAGES.items():
+        shutil.copyfile(draw(), REPO / target)
+        print(f"drew {target}")
     return 0
 
 
