@@ -52,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "corpus",
                     help="corpus folder (default: corpus/ in the repository, git-ignored)")
     ap.add_argument("--sample", type=Path, default=REPO / "aerosafe_daq" / "examples" / "sample",
-                    help="where to write the sample (default: aerosafe_daq/examples/sample, which datasets/sample links to)")
+                    help="where to write the sample (default: aerosafe_daq/examples/sample, "
+                    "which datasets/sample links to)")
     ap.add_argument("--no-sample", action="store_true", help="run the corpus only")
     ap.add_argument("--sample-only", action="store_true",
                     help="write the sample from an existing corpus, run nothing")
