@@ -136,21 +136,19 @@ def prepare(protocol: str | Path | Plan, *, devices: str | Path | None = None,
             placement_model: str | Path | None = None,
             cough_model: str | Path | None = None) -> tuple[Plan, dict[str, Any]]:
     """The checked plan and what session.json records of how it was asked for."""
-    from .. import examples
     from ..protocol import Plan, load_protocol
 
     if clock not in CLOCKS:
         raise RunError(f"clock {clock!r}: use one of {', '.join(CLOCKS)}")
     if isinstance(protocol, Plan):
-        plan, protocol_file = protocol, None
+        plan = protocol
         if devices is not None:
             raise RunError("devices: give a protocol file to load with another profile, or "
                            "load the Plan with load_protocol(path, devices)")
     else:
         plan = load_protocol(protocol, devices)
-        protocol_file = str(examples.resolve("protocol", protocol).resolve())
-    devices_file = str(examples.resolve("devices", devices).resolve()) if devices else None
-    given = {"protocol_file": protocol_file, "devices_file": devices_file, "clock_mode": clock,
+    given = {"protocol_file": plan.files.get("protocol_file"),
+             "devices_file": plan.files.get("devices_file"), "clock_mode": clock,
              "operator": operator or _login(),
              "placement_model": str(Path(placement_model).resolve()) if placement_model
              else None,
@@ -169,8 +167,11 @@ def resumed(session: Path) -> tuple[Plan, Path, str, dict[str, Any]]:
         raise RunError(f"{meta_path}: not a session to resume ({exc})") from None
     if not isinstance(meta, dict):
         raise RunError(f"{meta_path}: not a session to resume (not a JSON object)")
-    if not (session / LEDGER_NAME).exists() or not meta.get("protocol_file"):
+    if not (session / LEDGER_NAME).exists():
         raise RunError(f"{session}: this session has no ledger; it cannot be resumed")
+    if not meta.get("protocol_file"):
+        raise RunError(f"{session}: its session.json names no protocol file (a Plan built in "
+                       "code, not loaded from a file); it cannot be reloaded to resume")
     plan = load_protocol(meta["protocol_file"], meta.get("devices_file"))
     if plan.protocol_hash != meta.get("protocol_hash"):
         raise RunError(f"{meta['protocol_file']}: the protocol, its testbed or its device "

@@ -138,6 +138,8 @@ def load_protocol(path: str | Path, devices: str | Path | None = None) -> Plan:
                 purifier_model=profile.purifier_model(), rover_speed_m_per_s=speeds,
                 skipped=expander.skipped, protocol=protocol, profile=profile)
     plan.protocol_hash = _hash(protocol, testbed, profile, plan)
+    plan.files = {"protocol_file": str(path.resolve()),
+                  "devices_file": source.data["devices"] if devices is not None else None}
     return plan
 
 

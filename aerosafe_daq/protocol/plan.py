@@ -146,6 +146,9 @@ class Plan:
     """The validated protocol model (``protocol.model.Protocol``)."""
     profile: Any = None
     """The validated device profile (``protocol.profile.DeviceProfile``)."""
+    files: dict[str, str | None] = field(default_factory=dict)
+    """The files it was loaded from, absolute: ``protocol_file``, ``devices_file`` (None when
+    the protocol's own profile was used); what a resume reloads."""
 
     @property
     def trials(self) -> list[Trial]:

@@ -50,7 +50,9 @@ def test_run_returns_the_recorded_session_of_a_shipped_protocol(tmp_path, monkey
     assert meta["software"]["aerosafe-daq"] == aero.__version__
 
 
-def test_a_stop_raises_naming_the_folder_and_resume_runs_the_rest(protocol, tmp_path):
+@pytest.mark.parametrize("given", ["path", "plan"])
+def test_a_stop_raises_naming_the_folder_and_resume_runs_the_rest(protocol, tmp_path, given):
+    """A file or the Plan loaded from it: the session names the file, so resume reloads it."""
     seen: list[str] = []
 
     def walk_away(message: str) -> None:  # the operator interrupts at the prompt
@@ -59,7 +61,8 @@ def test_a_stop_raises_naming_the_folder_and_resume_runs_the_rest(protocol, tmp_
 
     out = tmp_path / "s"
     with pytest.raises(aero.RunStopped) as stopped:
-        aero.run(protocol, out=out, confirm=walk_away, progress=None)
+        aero.run(protocol if given == "path" else aero.load_protocol(protocol), out=out,
+                 confirm=walk_away, progress=None)
     assert seen == ["Move the chair; press Enter"]
     assert stopped.value.session == out
     assert stopped.value.reason == "interrupted"
