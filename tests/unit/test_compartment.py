@@ -127,6 +127,17 @@ def test_exact_solution_matches_solve_ivp(bin_average):
     np.testing.assert_allclose(exact, ivp, rtol=1e-6, atol=1e-9 * exact.max())
 
 
+@pytest.mark.parametrize("bin_average", [True, False])
+def test_the_exact_solution_holds_on_an_uneven_time_base(bin_average):
+    """Sample times as a torn or resampled log has them: the closed form at each, not at a
+    step it assumed (solve_ivp integrates step by step, the independent reference)."""
+    model = CompartmentModel.from_rates(GRID, RATES, t_s=T_S, bin_average=bin_average)
+    uneven = np.array([0.0, 3.0, 7.5, 30.0, 31.0, 95.0, 250.0, 251.5, 600.0])
+    exact, ivp = model.predict(mixed(), uneven), model.predict_ivp(mixed(), uneven)
+    assert exact.shape == (4, 9, uneven.size)
+    np.testing.assert_allclose(exact, ivp, rtol=1e-6, atol=1e-9 * exact.max())
+
+
 def test_a_defective_rate_matrix_falls_back_to_expm_and_stays_exact():
     # pure advection round the AC's loop (no mixing): repeated eigenvalues, no eigenbasis
     loop = {**RATES, "exchange_per_s": {"off": 0.0, "low": 0.0, "high": 0.0}}
@@ -161,14 +172,17 @@ def test_a_sealed_room_without_loss_keeps_its_mass():
                                                       final.shape), rtol=1e-6)
 
 
-def test_a_purifier_lowers_the_curve_most_in_its_cell_even_where_never_seen():
+@pytest.mark.parametrize(("row", "col"), [(2, 2), (0, 2), (2, 0), (1, 2)])
+def test_a_purifier_lowers_the_curve_most_in_its_cell_even_where_never_seen(row, col):
+    """Off the diagonal too: a purifier at [0, 2] (row 0, column 2) cleans cell 0 * 3 + 2,
+    not [2, 0] (a swapped row and column would)."""
     model = CompartmentModel.from_rates(GRID, RATES, t_s=T_S)
     off = conditions([{"cough_row": 1, "cough_col": 1}])
-    on = off.assign(purifier_row=2, purifier_col=2, purifier_fan=3)
+    on = off.assign(purifier_row=row, purifier_col=col, purifier_fan=3)
     y_off, y_on = model.predict(off)[0], model.predict(on)[0]
     assert (y_on <= y_off + 1e-12).all() and y_on.sum() < 0.95 * y_off.sum()
     drop = (y_off - y_on).sum(axis=1) / y_off.sum(axis=1)
-    assert drop.argmax() == 8  # the purifier's own cell [2, 2]
+    assert drop.argmax() == row * GRID.cols + col  # the purifier's own cell
     # a stronger fan removes more
     y_low = model.predict(on.assign(purifier_fan=1))[0]
     assert y_on.sum() < y_low.sum() < y_off.sum()

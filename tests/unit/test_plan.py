@@ -253,3 +253,38 @@ def test_protocol_hash_changes_with_the_protocol(lab):
     other = plan_of(lab, "trials:\n  - trial: {cough_cell: [1, 1], orientation: E}\n")
     assert one.protocol_hash == same.protocol_hash != other.protocol_hash
     assert one.protocol_hash.startswith("sha256:")
+
+
+def test_a_shuffled_order_is_the_same_in_every_process(lab):
+    """The order is drawn from the protocol's seed only: another interpreter (another
+    PYTHONHASHSEED, as a resumed run or a second host has) expands the same trials in the same
+    order with the same protocol hash, or --resume would refuse the session."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    path = lab.write("p.yaml", HEADER + textwrap.dedent("""
+    seed: 7
+    trials:
+      - sweep:
+          cough_cell: [[0, 0], [1, 1], [2, 2], [0, 2]]
+          orientation: [N, E, S, W]
+          ac: [{power: off}, {power: on, fan: low}]
+        order: shuffled
+    """).lstrip("\n"))
+    code = ("import json, sys; from aerosafe_daq.protocol import load_protocol; "
+            "p = load_protocol(sys.argv[1]); print(json.dumps([p.protocol_hash, "
+            "[[list(t.cough_cell), t.orientation, t.ac.label()] for t in p.trials]]))")
+    runs = [json.loads(subprocess.run([sys.executable, "-c", code, str(path)], check=True,
+                                      capture_output=True, text=True,
+                                      env={**os.environ, "PYTHONHASHSEED": seed}).stdout)
+            for seed in ("0", "1", "4242")]
+    assert runs[0] == runs[1] == runs[2]
+    here = load_protocol(path)
+    assert runs[0][0] == here.protocol_hash
+    order = [(tuple(c), o, a) for c, o, a in runs[0][1]]
+    assert len(set(order)) == 32  # the full factorial, each once
+    as_listed = [(c, o, a) for c in ((0, 0), (1, 1), (2, 2), (0, 2))
+                 for o in "NESW" for a in ("off", "low@north")]
+    assert sorted(order) == sorted(as_listed) and order != as_listed  # shuffled, not listed

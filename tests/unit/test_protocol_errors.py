@@ -52,6 +52,23 @@ def test_validate_reports_cell_outside_grid_with_line(lab):
     assert len(problems) == 1
 
 
+def test_negative_cells_are_outside_the_grid_wherever_a_cell_is_written(lab):
+    """Cells count from 0: -1 would index from the far wall in numpy, and must be refused."""
+    path = protocol(lab, """
+    trials:
+      - trial: {cough_cell: [-1, 0], orientation: N}
+      - trial: {cough_cell: [1, 1], orientation: N, purifier: {cell: [0, -2], fan: 2}}
+      - sweep:
+          cough_cell: [[1, 1], [2, -1]]
+          orientation: [N]
+    """)
+    problems = problems_of(load_protocol, path)
+    for snippet, cell in (("[-1, 0]", "[-1, 0]"), ("[0, -2]", "[0, -2]"), ("[2, -1]", "[2, -1]")):
+        assert_problem(problems, path, line_of(path, snippet),
+                       f"cell {cell} is outside the 3 x 3 grid (rows 0-2, cols 0-2)")
+    assert len(problems) == 3
+
+
 def test_cell_outside_grid_in_a_sweep_points_at_the_item(lab):
     path = protocol(lab, """
     trials:

@@ -244,3 +244,46 @@ def test_a_record_shorter_than_the_hold_has_figures_but_no_return():
     out = residence_metrics(t, c)
     assert not out["returned"].any() and np.isnan(out["mrt_s"]).all()
     assert np.isfinite(out["peak"]).all() and np.isfinite(out["baseline"]).all()
+
+
+DELAY_S = 40.0
+
+
+def far_sensor(t, amplitude=40.0, rise_s=60.0, fall_s=150.0):
+    """A sensor far from the cough: nothing for ``DELAY_S`` (the puff's travel), then
+    ``A (exp(-u/fall) - exp(-u/rise))`` with ``u = t - DELAY_S``, peaking at ``DELAY_S + u_p``
+    with ``u_p = ln(fall/rise) / (1/rise - 1/fall)`` (the derivative's zero)."""
+    u = np.clip(t - DELAY_S, 0, None)
+    return np.where(t >= DELAY_S, amplitude * (np.exp(-u / fall_s) - np.exp(-u / rise_s)), 0.0)
+
+
+def far_sensor_return_s(delta, amplitude=40.0, rise_s=60.0, fall_s=150.0):
+    """The peak time, and the time after it where the excess falls to ``delta``: the root,
+    past the peak, of the analytic curve (after its peak it only falls)."""
+    from scipy.optimize import brentq
+
+    t_peak = DELAY_S + np.log(fall_s / rise_s) / (1 / rise_s - 1 / fall_s)
+    f = lambda x: float(far_sensor(np.array([x]), amplitude, rise_s, fall_s)[0]) - delta  # noqa: E731
+    return t_peak, brentq(f, t_peak, 5000.0)
+
+
+@pytest.mark.parametrize("hold_s", [10.0, 30.0])
+def test_mrt_counts_from_the_peak_not_from_a_slow_start(hold_s):
+    """A far sensor whose excess is under delta for its first 40 s has not 'returned' at
+    t = 0: the MRT is where the excess falls back below delta after its peak (the first 1 Hz
+    sample past the analytic crossing), for the analysis and for the models' MRT alike."""
+    from aerosafe_daq.models import mrt as model_mrt
+    from aerosafe_daq.residence.metrics import time_to_baseline
+
+    excess = far_sensor(T)
+    delta = 1.0
+    assert (excess[(T >= 0) & (T <= 40)] < delta).all()  # the slow start the bug took as MRT 0
+    t_peak, crossing = far_sensor_return_s(delta)
+    assert 131.0 < t_peak < 132.0 and 500.0 < crossing < 900.0  # 40 + ln(2.5) / (1/60 - 1/150) = 131.6
+    expected = float(np.ceil(crossing))
+    got, back = time_to_baseline(T, excess[None], delta, hold_s)
+    assert back[0] and got[0] == expected
+    params = ResidenceParams(hold_s=hold_s)
+    r = residence_metrics(T, (BASE + excess)[None], params)  # no noise: delta is the 1 ug/m3 floor
+    assert r["delta"][0] == 1.0 and r["mrt_s"][0] == expected
+    assert model_mrt(T, excess[None, None], np.array([[delta]]), hold_s)[0, 0] == expected
