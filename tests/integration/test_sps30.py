@@ -437,6 +437,40 @@ def test_i2c_driver_identifies_and_reads_the_same_values(i2c_emulator, clock):
     assert i2c_emulator.model.mode == IDLE
 
 
+def _datasheet_crc8(data: bytes) -> int:
+    """The SPS30 datasheet's CRC-8 (section 6.2), bit by bit: polynomial 0x31, init 0xFF."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x31) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc
+
+
+def test_i2c_crc_and_the_start_frame_are_the_datasheets(i2c_emulator, clock):
+    """Datasheet vectors, not the emulator's own constructor: CRC(0xBEEF) = 0x92, and Start
+    Measurement (float output) is the write 0x00 0x10 0x03 0x00 0xAC. The production driver
+    must put exactly that frame on the bus."""
+    from aerosafe_daq.sim.emulators.sps30_i2c import strip_crc, with_crc
+
+    assert _datasheet_crc8(b"\xbe\xef") == 0x92 and _datasheet_crc8(b"\x03\x00") == 0xAC
+    assert with_crc(b"\xbe\xef") == bytes.fromhex("be ef 92")
+    assert strip_crc(bytes.fromhex("03 00 ac")) == b"\x03\x00"
+    assert strip_crc(bytes.fromhex("03 00 ad")) is None  # a wrong CRC is NACKed
+    written: list[bytes] = []
+    transceive = i2c_emulator.transceive
+
+    def bus(slave_address, tx_data, rx_length, read_delay, timeout):  # the wire, as driven
+        if tx_data:
+            written.append(bytes(tx_data))
+        return transceive(slave_address, tx_data, rx_length, read_delay, timeout)
+
+    i2c_emulator.transceive = bus
+    with i2c(i2c_emulator, clock):
+        pass
+    assert bytes.fromhex("00 10 03 00 ac") in written, [w.hex(" ") for w in written]
+
+
 def test_i2c_nacks_are_retried_then_raise_not_connected_then_recover(i2c_emulator, clock):
     with i2c(i2c_emulator, clock) as sensor:
         i2c_emulator.inject_nack(answers=2)
