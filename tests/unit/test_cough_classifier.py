@@ -232,3 +232,18 @@ def test_crop_window_centres_pads_and_draws_inside_the_clip():
     for _ in range(20):
         w = classifier.crop_window(a, 4, rng)
         assert len(w) == 4 and np.all(np.diff(w) == 1) and 0 <= w[0] <= 6
+
+
+def test_the_cnn_scores_held_out_coughs_above_held_out_non_coughs(tmp_path):
+    """Skill on a source it never saw: the chance a cough outscores a non-cough (the
+    Mann-Whitney AUC) after six epochs on three sources. Inverted training labels, or a network
+    that ignores its input, fail here (the fixture above trains two epochs for speed only)."""
+    clips = synthesize(tmp_path, n_sources=4, clips_per_source=4, seed=0, speech=False)
+    train, held = classifier.split_by_source(clips, 0.25, seed=0)
+    model = classifier.CoughDetector(epochs=6, batch_size=16, seed=0).fit(train)
+    scores = model.predict_windows([classifier.load_clip(c) for c in held])
+    is_cough = np.array([c.is_cough for c in held])
+    assert 0 < is_cough.sum() < len(held)
+    pos, neg = scores[is_cough], scores[~is_cough]
+    auc = (pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean()
+    assert auc >= 0.9, auc

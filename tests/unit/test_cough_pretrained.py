@@ -95,6 +95,23 @@ def test_coughs_are_found_at_their_onsets(data, model):
     assert sum(per_clip) == len(found) and max(per_clip) <= 2
 
 
+def test_held_out_coughs_score_above_held_out_non_coughs(data, model):
+    """Skill, on sources the model never saw: the chance that a cough outscores a non-cough
+    (the Mann-Whitney AUC) is high, and at its own threshold it calls most coughs and few
+    non-coughs. Inverted training labels, or a head that ignores its input, fail here."""
+    from aerosafe_daq.audio.classifier import load_clip
+
+    _, _, held = data
+    scores = model.predict_windows([load_clip(c) for c in held])
+    is_cough = np.array([c.is_cough for c in held])
+    assert 3 <= is_cough.sum() <= len(held) - 3
+    pos, neg = scores[is_cough], scores[~is_cough]
+    auc = ((pos[:, None] > neg[None, :]).mean() + 0.5 * (pos[:, None] == neg[None, :]).mean())
+    assert auc >= 0.9, auc
+    called = scores >= model.threshold
+    assert called[is_cough].mean() >= 0.7 and called[~is_cough].mean() <= 0.2
+
+
 def test_thresholds_are_chosen_on_validation_and_never_below_half(model):
     v = model.validation_
     assert model.threshold >= 0.5 and v["threshold"] == model.threshold
