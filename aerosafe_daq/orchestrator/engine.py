@@ -364,10 +364,13 @@ class Engine:
     def _switch(self, trial: Trial, action: Any, scheduled_s: float) -> None:
         on = action.command == "on"
         sent = self.clock.monotonic_ns()
-        self._relay_on[action.role] = on  # before: a failed switch is still switched off
+        # "on" from before the attempt, "off" only once it worked: a relay whose switching
+        # failed either way may be on, so the safety switch-off sends it off and records it
+        self._relay_on[action.role] = on or self._relay_on.get(action.role, False)
         device = self._device(action.role)
         try:
             device.set(on)
+            self._relay_on[action.role] = on
         except DeviceError as exc:
             problem = _unreachable(device)
             if problem is None:

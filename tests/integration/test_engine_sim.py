@@ -124,6 +124,62 @@ def test_a_sensor_dying_mid_cough_pauses_and_an_unattended_run_stops_with_relays
     assert "silent" in session.trials["note"].iloc[0]
 
 
+class RelayThatFails:
+    """A relay (wrapping the sim's) that cannot be switched while ``failing()`` says so."""
+
+    def __init__(self, inner, failing):
+        self.inner, self.failing = inner, failing
+        self.role = inner.role
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def set(self, on: bool) -> None:
+        if self.failing(on):
+            from aerosafe_daq.devices.base import DeviceNotConnectedError
+
+            raise DeviceNotConnectedError("board gone", role=self.role)
+        self.inner.set(on)
+
+
+def test_switching_off_goes_on_to_the_compressor_when_the_fog_relay_fails(tmp_path):
+    """The compressor sticks once at the end of its pulse (the run stops, its trial aborted)
+    and by then the fog's board is gone: the safety switch-off records the fog's failure and
+    still switches the compressor off."""
+    from aerosafe_daq.orchestrator import Engine, EngineError
+    from aerosafe_daq.recording import Recorder
+
+    plan = load_protocol(PROTOCOLS / "quickstart.yaml")
+    world, devices = sim_devices(plan, resolution_m=0.2)
+    state = {"fog dead": False, "stuck once": True}
+
+    def fog_fails(on: bool) -> bool:
+        state["fog dead"] |= world.relays["compressor"]
+        return state["fog dead"]
+
+    def compressor_sticks(on: bool) -> bool:
+        if not on and state["stuck once"]:
+            state["stuck once"] = False
+            return True
+        return False
+
+    devices["cougher.fog"] = RelayThatFails(devices["cougher.fog"], fog_fails)
+    devices["cougher.compressor"] = RelayThatFails(devices["cougher.compressor"],
+                                                   compressor_sticks)
+    with Recorder(tmp_path / "s", clock=world.clock) as recorder, \
+            pytest.raises(EngineError, match="cougher.compressor: board gone"):
+        Engine(plan, devices, world.clock, recorder, world=world).run()
+    assert world.relays == {"fog": False, "compressor": False}
+    session = Session(tmp_path / "s")
+    assert list(session.trials["status"]) == ["aborted"]
+    events = session.events
+    first = events[events.trial == 0]
+    fog = first[first.source == "cougher.fog"]
+    assert "could not switch off" in " ".join(fog[fog.kind == "error"]["value"].astype(str))
+    valve = first[first.source == "cougher.compressor"]
+    assert list(valve["kind"])[-1] == "off"  # switched off for safety after the fog failed
+
+
 @pytest.mark.slow
 def test_the_grid_sweep_runs_every_planned_trial_with_its_conditions(tmp_path):
     """All 372 trials of protocols/grid-sweep.yaml through the engine and the recorder, each

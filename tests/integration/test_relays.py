@@ -250,6 +250,22 @@ def test_all_off_switches_off_every_open_relay(board):
         assert sorted(all_off()) == ["cougher.compressor", "cougher.fog"]
 
 
+def test_all_off_goes_on_to_the_next_relay_when_one_cannot_be_switched(board):
+    """The fog's board is gone (unplugged): the compressor, on another board, still goes off,
+    and only the fog is named for the operator to switch off by hand."""
+    context = DeviceContext()
+    with LcusEmulator(channels=2) as other, \
+            LcusRelay("cougher.fog", lcus(board.port, 1), context) as fog, \
+            LcusRelay("cougher.compressor", lcus(other.port, 1), context) as valve:
+        fog.set(True)
+        valve.set(True)
+        assert board.wait_for(lambda: board.is_on(1)) and other.wait_for(lambda: other.is_on(1))
+        board.drop(power_loss=False)  # the first relay's off will fail
+        assert all_off() == ["cougher.fog"]
+        assert other.wait_for(lambda: not other.is_on(1))
+        assert valve.state is False
+
+
 def test_relay_left_on_when_the_interpreter_exits_is_switched_off(board):
     script = ("from aerosafe_daq.devices.registry import DeviceContext\n"
               "from aerosafe_daq.devices.relay import LcusRelay\n"
