@@ -1,0 +1,67 @@
+"""The write-ahead ledger, read as its docstring specifies: what resume runs again, a torn last
+line, attempts; written by hand here, line by line, as a crash leaves it."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from aerosafe_daq.orchestrator.ledger import Ledger, LedgerError, read_ledger
+
+
+def lines(*entries: dict) -> str:
+    return "".join(json.dumps({**e, "time": 1.0}) + "\n" for e in entries)
+
+
+def start(i: int, attempt: int = 1) -> dict:
+    return {"kind": "trial_start", "trial": i, "attempt": attempt}
+
+
+def end(i: int, status: str, attempt: int = 1) -> dict:
+    return {"kind": "trial_end", "trial": i, "attempt": attempt, "status": status, "note": ""}
+
+
+def test_resume_runs_again_every_trial_not_done_or_skipped(tmp_path):
+    """An interlock's abort, an interruption, a trial cut by a crash (started, never ended) and
+    one never started all run again; done and skipped never do."""
+    path = tmp_path / "ledger.jsonl"
+    path.write_text(lines({"kind": "run", "resume": False, "plan": [0, 1, 2, 3, 4, 5]},
+                          start(0), end(0, "done"), start(1), end(1, "aborted"),
+                          start(2), end(2, "skipped"), start(3), end(3, "interrupted"),
+                          start(4)))
+    state = read_ledger(path)
+    assert state.status == {0: "done", 1: "aborted", 2: "skipped", 3: "interrupted",
+                            4: "running"}
+    assert state.unfinished([0, 1, 2, 3, 4, 5]) == [1, 3, 4, 5]
+    assert state.runs == 1
+
+
+def test_a_torn_last_line_is_ignored_and_a_torn_middle_line_is_an_error(tmp_path):
+    path = tmp_path / "ledger.jsonl"
+    whole = lines({"kind": "run", "resume": False}, start(0), end(0, "done"), start(1))
+    path.write_text(whole + '{"kind": "trial_end", "trial": 1, "att')  # died mid-write
+    state = read_ledger(path)
+    assert state.status == {0: "done", 1: "running"}  # trial 1's end never made it
+    assert state.unfinished([0, 1]) == [1]
+    path.write_text(lines(start(0)) + "{not json\n" + lines(end(0, "done")))
+    with pytest.raises(LedgerError, match=r"ledger.jsonl:2: not a ledger line"):
+        read_ledger(path)
+
+
+def test_attempts_count_each_start_across_runs_and_a_resumed_ledger_appends(tmp_path):
+    ledger = Ledger(tmp_path)
+    ledger.run(resume=False, trials=[0, 1])
+    assert ledger.trial_start(0) == 1
+    ledger.trial_end(0, "aborted", "interlock: sensor pm-11 silent")
+    again = Ledger(tmp_path)  # a resume reads what is there and appends
+    assert again.state.unfinished([0, 1]) == [0, 1]
+    again.run(resume=True, trials=[0, 1])
+    assert again.trial_start(0) == 2
+    again.trial_end(0, "done")
+    state = read_ledger(tmp_path / "ledger.jsonl")
+    assert state.attempts == {0: 2} and state.status == {0: "done"} and state.runs == 2
+    written = [json.loads(line) for line in (tmp_path / "ledger.jsonl").read_text().splitlines()]
+    assert [w["kind"] for w in written] == ["run", "trial_start", "trial_end", "run",
+                                            "trial_start", "trial_end"]
+    assert written[2]["note"] == "interlock: sensor pm-11 silent" and written[3]["resume"]
