@@ -124,6 +124,57 @@ def test_a_sensor_dying_mid_cough_pauses_and_an_unattended_run_stops_with_relays
     assert "silent" in session.trials["note"].iloc[0]
 
 
+class SensorStuckHigh:
+    """A particle sensor (wrapping the sim's) that reads 50 ug/m3 high from the fog on: its
+    optics fouled by the cough, it never comes back to its baseline."""
+
+    def __init__(self, inner, world):
+        self.inner, self.world, self.fouled = inner, world, False
+        self.role = inner.role
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def read(self):
+        from dataclasses import replace
+
+        self.fouled |= self.world.relays["fog"]
+        sample = self.inner.read()
+        if sample is None or not self.fouled:
+            return sample
+        return replace(sample, pm1_0=sample.pm1_0 + 50, pm2_5=sample.pm2_5 + 50,
+                       pm4_0=sample.pm4_0 + 50, pm10=sample.pm10 + 50)
+
+
+@pytest.mark.parametrize("stuck", [False, True])
+def test_the_settle_waits_for_every_sensor_to_be_back(tmp_path, stuck):
+    """quickstart's settle: every sensor within 3 ug/m3 of its baseline for 10 s, at most
+    2 min. One sensor that never comes back holds it to its timeout, however calm the other
+    eight; without it the room settles, after at least the hold."""
+    from aerosafe_daq.orchestrator import Engine
+    from aerosafe_daq.recording import Recorder
+
+    plan = load_protocol(PROTOCOLS / "quickstart.yaml")
+    plan.steps = plan.steps[:1]
+    rule = plan.trials[0].settle
+    assert (rule.until, rule.within_ug_m3, rule.hold_s, rule.timeout_s) == \
+        ("baseline", 3.0, 10.0, 120.0)
+    world, devices = sim_devices(plan, resolution_m=0.2)
+    if stuck:
+        devices["sensors.pm-00"] = SensorStuckHigh(devices["sensors.pm-00"], world)
+    with Recorder(tmp_path / "s", clock=world.clock) as recorder:
+        engine = Engine(plan, devices, world.clock, recorder, world=world)
+        engine.run()
+    (outcome,) = engine.outcomes
+    kinds = list(Session(tmp_path / "s").events.query("source == 'engine'")["kind"])
+    if stuck:
+        assert outcome.settle_s == 120.0 and "settle timeout" in kinds
+        assert "settle timed out after 120 s" in outcome.note
+    else:
+        assert 10.0 <= outcome.settle_s < 120.0 and "settled" in kinds
+        assert "settle timeout" not in kinds
+
+
 class RelayThatFails:
     """A relay (wrapping the sim's) that cannot be switched while ``failing()`` says so."""
 
