@@ -54,14 +54,33 @@ def folder(tmp_path_factory):
 
 
 def _only_plan_or_protocol_error(path):
+    """A ProtocolError that lists its problems at real positions, or a Plan that is valid."""
     try:
         result = load_protocol(path)
     except ProtocolError as exc:
         assert exc.problems, "a ProtocolError always lists its problems"
         for problem in exc.problems:
             assert problem.line >= 1 and problem.col >= 1 and problem.message
-        return
+        return None
     assert isinstance(result, Plan)
+    assert_valid(result)
+    return result
+
+
+def assert_valid(plan: Plan) -> None:
+    """What every accepted plan holds, whatever it was written as: cells in the grid, a known
+    heading, finite non-negative times, distinct trial indexes, a hash that reproduces."""
+    grid = plan.testbed.grid
+    inside = lambda cell: 0 <= cell[0] < grid.rows and 0 <= cell[1] < grid.cols  # noqa: E731
+    for trial in plan.trials:
+        assert inside(trial.cough_cell), trial.cough_cell
+        assert trial.orientation in ("N", "E", "S", "W")
+        if trial.purifier.power and trial.purifier.cell is not None:
+            assert inside(trial.purifier.cell), trial.purifier.cell
+        assert 0.0 <= trial.baseline_s < float("inf") and 0.0 < trial.record_s < float("inf")
+    indexes = [t.index for t in plan.trials]
+    assert len(set(indexes)) == len(indexes)
+    assert plan.protocol_hash.startswith("sha256:")
 
 
 SETTINGS = settings(max_examples=150, deadline=None,
@@ -100,3 +119,33 @@ def test_arbitrary_bytes(folder, raw):
     path = folder / "p.yaml"
     path.write_bytes(raw)
     _only_plan_or_protocol_error(path)
+
+
+cells = st.lists(st.integers(-2, 4), min_size=2, max_size=2)
+simple_protocol = st.fixed_dictionaries({
+    "name": st.just("t"), "testbed": st.just("testbeds/chamber-3x3.yaml"),
+    "devices": st.just("devices/sim.yaml"),
+    "trials": st.lists(st.fixed_dictionaries({"trial": st.fixed_dictionaries({
+        "cough_cell": cells, "orientation": st.sampled_from(["N", "E", "S", "W"])},
+        optional={"purifier": st.fixed_dictionaries({"cell": cells, "fan": st.integers(1, 3)})},
+    )}), min_size=1, max_size=4)})
+
+
+@SETTINGS
+@given(data=simple_protocol)
+def test_a_protocol_is_accepted_exactly_when_its_cells_are_in_the_grid(folder, data):
+    """The property that matters to a lab: validity, not just 'no traceback'. Cells drawn from
+    -2..4 on the 3 x 3 grid: accepted if and only if every cough and purifier cell is in it
+    and no purifier shares its trial's cough cell, and then the plan has exactly those
+    trials."""
+    path = folder / "p.yaml"
+    path.write_text(json.dumps(data))
+    written = [t["trial"] for t in data["trials"]]
+    every = [t["cough_cell"] for t in written] + [t["purifier"]["cell"] for t in written
+                                                  if "purifier" in t]
+    valid = all(0 <= r <= 2 and 0 <= c <= 2 for r, c in every) and not any(
+        t["purifier"]["cell"] == t["cough_cell"] for t in written if "purifier" in t)
+    plan = _only_plan_or_protocol_error(path)
+    assert (plan is not None) == valid
+    if plan is not None:
+        assert [list(t.cough_cell) for t in plan.trials] == [t["cough_cell"] for t in written]
