@@ -39,3 +39,44 @@ def test_a_second_resume_copies_from_the_set_aside_recording_not_the_partial_one
         readings(rec, clock, 200.0, 3)
     assert pm1(folder) == [100.0, 101.0, 102.0, 103.0, 104.0, 200.0, 201.0, 202.0]
     assert not (folder / PREVIOUS_NAME).exists()
+
+
+def test_recover_keeps_one_copy_of_a_record_written_twice(tmp_path):
+    """A torn file can hold the same message twice (a chunk written again after a flush that
+    was cut): the same topic, sequence and log time. The salvage keeps one; every other
+    message stays, in order."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    from aerosafe_daq.recording import recover
+
+    folder = tmp_path / "s"
+    clock = SimClock(start_ns=10**9)
+    with Recorder(folder, clock=clock) as rec:
+        readings(rec, clock, 100.0, 6)
+    original = folder / "recording.mcap"
+    with open(original, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        messages = [(channel, schema, message) for schema, channel, message
+                    in reader.iter_messages()]
+    assert len(messages) == 6
+    doubled = tmp_path / "doubled.mcap"
+    with open(doubled, "wb") as out:
+        writer = Writer(out, chunk_size=1, compression=CompressionType.NONE)  # a chunk each
+        writer.start(profile="aerosafe", library="test")
+        (schema,) = summary.schemas.values()
+        sid = writer.register_schema(schema.name, schema.encoding, schema.data)
+        (channel,) = summary.channels.values()
+        cid = writer.register_channel(channel.topic, channel.message_encoding, sid)
+        order = [0, 1, 2, 3, 2, 3, 4, 5]  # messages 2 and 3 written again
+        for k in order:
+            _, _, m = messages[k]
+            writer.add_message(cid, log_time=m.log_time, publish_time=m.publish_time,
+                               sequence=m.sequence, data=m.data)
+        writer.finish()
+    data = doubled.read_bytes()
+    original.write_bytes(data[: len(data) - 200])  # torn: the summary and footer are gone
+    result = recover(folder)
+    assert result.messages == {"/pm/pm-00": 6}
+    assert pm1(folder) == [100.0, 101.0, 102.0, 103.0, 104.0, 105.0]
