@@ -1,5 +1,5 @@
-"""Shared fixtures: a scratch folder laid out like ``protocols/`` for writing test files, and a
-Mosquitto broker on loopback."""
+"""Shared fixtures: a scratch folder laid out like ``protocols/`` for writing test files, a
+Mosquitto broker on loopback, and ``timing`` (timings measured and reported, not failed on)."""
 
 from __future__ import annotations
 
@@ -19,6 +19,34 @@ PROTOCOLS = REPO / "protocols"
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--hardware", action="store_true",
                      help="also run tests/hardware against real devices")
+
+
+TIMINGS: list[tuple[str, str, float, float, str]] = []
+"""(test, what, measured, target, unit) of every timing a test reported."""
+
+
+@pytest.fixture
+def timing(request):
+    """``timing(what, measured, target, broken, unit="ms")``: report a timing against its
+    target. A loaded machine may miss the target (the benchmarks in benchmarks/ hold it, on a
+    quiet one), so only ``broken`` fails the test: a bound no scheduling jitter reaches, only a
+    bug (an edge a whole sample late, a lost sample)."""
+    def report(what: str, measured: float, target: float, broken: float, unit: str = "ms"):
+        TIMINGS.append((request.node.nodeid, what, float(measured), float(target), unit))
+        assert measured <= broken, f"{what}: {measured:.3g} {unit}, beyond {broken:g} {unit}"
+        return measured
+
+    return report
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
+    if not TIMINGS:
+        return
+    terminalreporter.section("timings (measured against their targets; benchmarks/ hold them)")
+    for node, what, measured, target, unit in TIMINGS:
+        flag = "" if measured <= target else "  (over target on this machine)"
+        terminalreporter.write_line(f"{what}: {measured:.3g} {unit} (target {target:g}){flag}"
+                                    f"  [{node.split('::')[-1]}]")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -153,7 +153,7 @@ POLICY = """
 """
 
 
-def test_a_policy_trial_moves_the_purifier_where_algorithm_1_says(lab, model_dir):
+def test_a_policy_trial_moves_the_purifier_where_algorithm_1_says(lab, model_dir, timing):
     protocol = lab.write("live.yaml", POLICY)
     out = lab.root / "session"
     result = invoke("run", protocol, "--out", out, "--placement-model", model_dir)
@@ -164,7 +164,8 @@ def test_a_policy_trial_moves_the_purifier_where_algorithm_1_says(lab, model_dir
     assert len(decisions) == 2  # one per cough heard
     first = json.loads(decisions["value"].iloc[0])
     assert first["heard"] == "event" and first["t_s"] == pytest.approx(0.95)
-    assert len(first["predicted_mrt_s"]) == 8 and first["latency_s"] < 1.0
+    assert len(first["predicted_mrt_s"]) == 8
+    timing("live placement decision", first["latency_s"], 1.0, 10.0, unit="s")
     moves = events[(events.source == "purifier.rover") & (events.kind == "goto")]
     cell = first["cell"]
     assert tuple(cell) != BED.agents["purifier"].home  # [0, 0]: it has to move

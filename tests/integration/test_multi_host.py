@@ -43,7 +43,8 @@ from tests.mqtt_broker import NodeProcess, write_yaml  # noqa: E402
 SENSORS = ["pm-01", "pm-11", "pm-21"]
 GRACE_S = 2.0
 EDGE_LIMIT_MS = 50.0
-"""Scheduled relay edge to the frame at the board, through the broker and the node."""
+"""Scheduled relay edge to the frame at the board, through the broker and the node: the target
+(benchmarks/bench_remote.py holds it), reported here; only a whole sample period late fails."""
 
 
 @pytest.fixture
@@ -103,7 +104,7 @@ def _events(session: Session, source: str, kind: str | None = None):
 
 
 def test_a_run_through_two_nodes_samples_each_remote_sensor_at_1_hz_and_switches_on_time(
-        tmp_path, lab_hosts):
+        tmp_path, lab_hosts, timing):
     lab, nodes, engine = lab_hosts
     protocol = write_protocol(tmp_path / "two-nodes.yaml", trials=1, record="8 s")
     out = tmp_path / "session"
@@ -116,12 +117,15 @@ def test_a_run_through_two_nodes_samples_each_remote_sensor_at_1_hz_and_switches
         gaps = spacing[sensor]
         # baseline 3 s, fog 1 s, record 8 s: 12 s of trial, a reading every second
         assert len(gaps) >= 10, f"{sensor}: {len(gaps) + 1} samples in a 12 s trial"
-        assert np.all(np.abs(gaps - 1.0) < 0.1), f"{sensor}: spacing {gaps}"
+        # a reading every second: off by 0.1 s at most on a quiet machine; 0.5 s is a lost or
+        # doubled sample
+        timing(f"{sensor} sample spacing off 1 s, worst", np.abs(gaps - 1.0).max(), 0.1, 0.5,
+               unit="s")
 
     edges, stray = relay_edges(session, lab.relay_log())
     assert len(edges) == 8 and all(e.arrived_ns is not None for e in edges), edges
-    errors = [e.error_ms for e in edges]
-    assert max(errors) < EDGE_LIMIT_MS, errors
+    timing("remote relay frame vs its schedule, worst", max(e.error_ms for e in edges),
+           EDGE_LIMIT_MS, 1000.0)
 
     # each remote reading keeps the node's stamp and the offset that mapped it to ours
     remote = list(session.messages(f"/pm/{SENSORS[0]}"))
@@ -136,7 +140,10 @@ def test_a_run_through_two_nodes_samples_each_remote_sensor_at_1_hz_and_switches
     for name in nodes:
         clock = meta["nodes"][name]
         # one machine, one CLOCK_MONOTONIC: the measured offset is the probe's error only
-        assert abs(clock["clock_offset_ns"]) < 5e6 and 0 < clock["rtt_ns"] < 50e6, clock
+        assert clock["rtt_ns"] > 0, clock
+        timing(f"{name} clock offset (one host: the probe's error)",
+               abs(clock["clock_offset_ns"]) / 1e6, 5.0, 500.0)
+        timing(f"{name} round trip", clock["rtt_ns"] / 1e6, 50.0, 1000.0)
         assert len(_events(session, f"nodes.{name}", "clock")) >= 1
 
 

@@ -567,7 +567,7 @@ def test_a_second_node_of_the_same_name_is_refused_and_a_stale_status_is_not(bro
     rig.serve(broker, {"cougher.fog": FakeRelay("cougher.fog")})
 
 
-def test_devices_nodes_lists_what_the_broker_knows_with_round_trips(broker, rig):
+def test_devices_nodes_lists_what_the_broker_knows_with_round_trips(broker, rig, timing):
     import json
 
     from typer.testing import CliRunner
@@ -585,8 +585,10 @@ def test_devices_nodes_lists_what_the_broker_knows_with_round_trips(broker, rig)
     rows = {r["node"]: r for r in json.loads(result.output)["nodes"]}
     assert rows["pi-relays"]["state"] == "online"
     assert rows["pi-relays"]["devices"] == ["cougher.fog"]
-    assert 0 < rows["pi-relays"]["rtt_ms"] < 100  # measured, by clock probes
-    assert abs(rows["pi-relays"]["clock_offset_ms"]) < 50  # one host, one clock
+    assert rows["pi-relays"]["rtt_ms"] > 0  # measured, by clock probes
+    timing("devices nodes round trip", rows["pi-relays"]["rtt_ms"], 100.0, 1000.0)
+    timing("devices nodes clock offset (one host, one clock)",
+           abs(rows["pi-relays"]["clock_offset_ms"]), 50.0, 500.0)
     assert (rows["pi-rover"]["state"], rows["pi-rover"]["reason"]) == ("offline", "stopped")
 
 

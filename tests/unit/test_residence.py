@@ -279,7 +279,8 @@ def test_mrt_counts_from_the_peak_not_from_a_slow_start(hold_s):
     delta = 1.0
     assert (excess[(T >= 0) & (T <= 40)] < delta).all()  # the slow start the bug took as MRT 0
     t_peak, crossing = far_sensor_return_s(delta)
-    assert 131.0 < t_peak < 132.0 and 500.0 < crossing < 900.0  # 40 + ln(2.5) / (1/60 - 1/150) = 131.6
+    # t_p = 40 + ln(2.5) / (1/60 - 1/150) = 131.6 s; the crossing well inside the 960 s record
+    assert 131.0 < t_peak < 132.0 and 500.0 < crossing < 900.0
     expected = float(np.ceil(crossing))
     got, back = time_to_baseline(T, excess[None], delta, hold_s)
     assert back[0] and got[0] == expected
