@@ -170,8 +170,14 @@ def test_cough_detect_takes_many_files_and_prints_json_lines(tmp_path, data, mod
     assert [row["path"] for row in lines] == [str(quiet), str(cough)]
     assert lines[0] == {"path": str(quiet), "duration_s": 3.0, "detections": []}
     assert lines[1]["duration_s"] == 4.0
-    for d in lines[1]["detections"]:
+    # at the model's own threshold (not --threshold 0): the cough is found at its onset, the
+    # clip's first sample over 5 % of its peak, 1 s in
+    onset = 1.0 + int(np.argmax(np.abs(a) > 0.05 * np.abs(a).max())) / FS
+    found = lines[1]["detections"]
+    assert found and any(abs(d["t_s"] - onset) < 0.05 for d in found), (onset, found)
+    for d in found:
         assert set(d) == {"t_s", "end_s", "confidence", "cell"} and d["t_s"] < d["end_s"]
+        assert d["confidence"] >= model.threshold
     assert "gone.wav: no such file" in result.stderr
 
 
