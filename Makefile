@@ -3,6 +3,7 @@
 #   make bench   the performance scripts in benchmarks/ (JSON each)
 #   make test    set up .venv with the test tools and run the fast test suite (what CI runs)
 #   make test-all  also the slow end-to-end checks
+#   make mutate  mutation testing of the science and safety core (not in CI; docs/testing.md)
 #   make corpus  regenerate the models' training corpus on the sim (corpus/, about 40 min on
 #                2 cores; skips sessions already complete) and its sample in datasets/sample/
 
@@ -13,7 +14,7 @@ PIP    := $(BIN)/python -m pip
 # torch, when an extra asks for it, is pinned to 2.13.0 in pyproject.toml: that pin takes the
 # CPU build; an open range would pull a CUDA build of several GB.
 
-.PHONY: demo test test-all lint bench clean corpus
+.PHONY: demo test test-all lint bench clean corpus mutate
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -51,6 +52,15 @@ lint: $(VENV)/.stamp-dev
 
 bench: $(VENV)/.stamp-dev
 	@for b in benchmarks/bench_*.py; do [ -e "$$b" ] || continue; $(BIN)/python $$b; done
+
+# Mutation testing of the science and safety core ([tool.mutmut] in pyproject.toml; hours for
+# all of it on 2 cores): MUTANTS='aerosafe_daq.orchestrator.ledger*' runs one module's.
+MUTANTS ?=
+mutate: $(VENV)/.stamp-dev
+	$(PIP) install --quiet 'mutmut>=3.3'
+	rm -rf mutants
+	$(BIN)/mutmut run $(MUTANTS)
+	$(BIN)/python scripts/mutation_report.py
 
 corpus: $(VENV)/.stamp-demo
 	$(BIN)/python analysis/make_corpus.py

@@ -64,9 +64,11 @@ def test_the_version_and_source_say_which_commit_made_the_data():
     source = provenance.source()
     head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
                           text=True)
-    if head.returncode == 0:  # this checkout: the commit from git, dirty a bool
+    if head.returncode == 0 and (REPO / ".git").exists():  # a checkout: from git, dirty a bool
         assert source["commit"] == head.stdout.strip()
         assert isinstance(source["dirty"], bool)
+    elif head.returncode == 0 and source["commit"]:  # a copy of one: from the version's +g
+        assert head.stdout.strip().startswith(source["commit"])
     software = provenance.software()
     for dist in ("scipy", "numpy", "torch", "onnxruntime", "pyroomacoustics", "mcap"):
         assert dist in software  # a version, or None when not installed

@@ -65,3 +65,63 @@ def test_attempts_count_each_start_across_runs_and_a_resumed_ledger_appends(tmp_
     assert [w["kind"] for w in written] == ["run", "trial_start", "trial_end", "run",
                                             "trial_start", "trial_end"]
     assert written[2]["note"] == "interlock: sensor pm-11 silent" and written[3]["resume"]
+
+
+def test_every_line_written_is_the_documented_object_and_the_state_follows_it(tmp_path):
+    """The lines, field by field (the module docstring's format), the state kept in memory as
+    it goes, and the same state read back from the file."""
+    ledger = Ledger(tmp_path)
+    ledger.run(resume=False, plan=[3, 4])
+    assert ledger.state.runs == 1
+    assert ledger.trial_start(3) == 1 and ledger.state.attempts == {3: 1}
+    assert ledger.state.status == {3: "running"}
+    ledger.trial_end(3, "interrupted", "ended by SIGTERM")
+    assert ledger.state.status == {3: "interrupted"}
+    ledger.run(resume=True, plan=[3, 4])
+    assert ledger.state.runs == 2 and ledger.trial_start(3) == 2
+    ledger.trial_end(3, "done")
+    written = [json.loads(line) for line in (tmp_path / "ledger.jsonl").read_text().splitlines()]
+    for line in written:
+        assert isinstance(line.pop("time"), float)
+    assert written == [
+        {"kind": "run", "resume": False, "plan": [3, 4]},
+        {"kind": "trial_start", "trial": 3, "attempt": 1},
+        {"kind": "trial_end", "trial": 3, "attempt": 1, "status": "interrupted",
+         "note": "ended by SIGTERM"},
+        {"kind": "run", "resume": True, "plan": [3, 4]},
+        {"kind": "trial_start", "trial": 3, "attempt": 2},
+        {"kind": "trial_end", "trial": 3, "attempt": 2, "status": "done", "note": ""},
+    ]
+    state = read_ledger(tmp_path / "ledger.jsonl")
+    assert (state.runs, state.attempts, state.status) == (2, {3: 2}, {3: "done"})
+
+
+def test_lines_without_their_optional_fields_read_with_the_documented_defaults(tmp_path):
+    """A trial_start without ``attempt`` counts one more than before; a trial_end without
+    ``status`` is done; unknown kinds and lines without a trial are passed over."""
+    path = tmp_path / "ledger.jsonl"
+    path.write_text(lines({"kind": "run"}, {"kind": "trial_start", "trial": 0},
+                          {"kind": "trial_start", "trial": 0}, {"kind": "trial_end", "trial": 0},
+                          {"kind": "trial_start", "trial": "x"}, {"kind": "note", "trial": 1},
+                          {"kind": "trial_start", "trial": 2, "attempt": 5}))
+    state = read_ledger(path)
+    assert state.attempts == {0: 2, 2: 5}
+    assert state.status == {0: "done", 2: "running"} and state.runs == 1
+    with pytest.raises(LedgerError, match="cannot read the ledger"):
+        read_ledger(tmp_path / "missing" / "ledger.jsonl")
+
+
+def test_a_trial_ended_without_starting_and_values_that_are_not_json(tmp_path):
+    """A trial skipped before it started ends at attempt 0; a path among a run's fields is
+    written as its text; a blank line (an editor's, a filesystem's) is passed over."""
+    from pathlib import Path
+
+    ledger = Ledger(tmp_path)
+    ledger.run(resume=False, out=Path("/data/s"))
+    ledger.trial_end(7, "skipped", "skipped at the prompt")
+    written = [json.loads(line) for line in (tmp_path / "ledger.jsonl").read_text().splitlines()]
+    assert written[0]["out"] == "/data/s"
+    assert (written[1]["trial"], written[1]["attempt"], written[1]["status"]) == (7, 0, "skipped")
+    path = tmp_path / "ledger.jsonl"
+    path.write_text(path.read_text() + "\n\n" + lines(start(8)))
+    assert read_ledger(path).status == {7: "skipped", 8: "running"}

@@ -1,0 +1,72 @@
+"""The kill rate per module of the last ``mutmut run`` (``make mutate``), as JSON and a table.
+
+mutmut names each mutant ``<module>.<function>__mutmut_<n>``; this groups ``mutmut results
+--all true`` by module and prints killed / total against the 85 % target, then the surviving
+mutants' names (``mutmut show NAME`` prints each diff).
+
+    .venv/bin/python scripts/mutation_report.py [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+TARGET = 0.85
+LINE = re.compile(r"^\s*(?P<name>\S+): (?P<status>.+)$")
+
+
+def results(mutmut: str) -> list[tuple[str, str]]:
+    out = subprocess.run([mutmut, "results", "--all", "true"], capture_output=True, text=True,
+                         check=True).stdout
+    return [(m["name"], m["status"].strip()) for m in map(LINE.match, out.splitlines()) if m]
+
+
+def module_of(name: str) -> str:
+    """``aerosafe_daq.orchestrator.ledger.xǁLedgerǁrun__mutmut_1`` -> its module."""
+    head = name.split("__mutmut_")[0]
+    parts = head.split(".")
+    return ".".join(p for p in parts[:-1]) if len(parts) > 1 else head
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print JSON only")
+    args = ap.parse_args()
+    mutmut = str(Path(sys.executable).with_name("mutmut"))
+    by_module: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
+    for name, status in results(mutmut):
+        by_module[module_of(name)][status].append(name)
+    report = {}
+    for module, statuses in sorted(by_module.items()):
+        unchecked = len(statuses.get("not checked", []))
+        checked = sum(len(v) for v in statuses.values()) - unchecked
+        killed = len(statuses.get("killed", []))
+        report[module] = {"killed": killed, "checked": checked, "not_checked": unchecked,
+                          "kill_rate": round(killed / checked, 3) if checked else None,
+                          "target": TARGET,
+                          "not_killed": {s: names for s, names in statuses.items()
+                                         if s not in ("killed", "not checked")}}
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    for module, r in report.items():
+        if not r["checked"]:
+            print(f"{module}: not run ({r['not_checked']} mutants)")
+            continue
+        flag = "" if r["kill_rate"] >= TARGET else "  BELOW TARGET"
+        print(f"{module}: {r['killed']}/{r['checked']} killed ({r['kill_rate']:.1%}){flag}"
+              + (f", {r['not_checked']} not run" if r["not_checked"] else ""))
+        for status, names in r["not_killed"].items():
+            for name in names:
+                print(f"    {status}: {name}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
