@@ -75,6 +75,37 @@ class Lab:
             path.write_text(textwrap.dedent(text).lstrip("\n"))
         return path
 
+    def short_protocol(self, *, baseline: str, record: str, fog: str) -> Path:
+        """``short.yaml``: three sim trials with fast rovers (``devices/fast.yaml``), no
+        settle, the given baseline, record and fog, for engine tests on either clock."""
+        self.write("devices/fast.yaml", """
+        name: fast
+        sensors:
+          "*": {driver: sim}
+        cougher:
+          rover: {driver: sim, speed: 20 m/s}
+          fog: {driver: sim}
+          compressor: {driver: sim}
+        purifier:
+          rover: {driver: sim, speed: 20 m/s}
+          fan: {driver: sim, model: core-200s}
+        ac: {driver: sim}
+        """)
+        return self.write("short.yaml", f"""
+        name: short
+        testbed: testbeds/chamber-3x3.yaml
+        devices: devices/fast.yaml
+        defaults:
+          baseline: {baseline}
+          record: {record}
+          settle: {{until: none}}
+          cough: {{count: 1, duration: 0.5 s, fog: {fog}}}
+        trials:
+          - trial: {{cough_cell: [1, 1], orientation: N}}
+          - trial: {{cough_cell: [0, 1], orientation: E}}
+          - trial: {{cough_cell: [2, 1], orientation: S}}
+        """)
+
 
 @pytest.fixture
 def lab(tmp_path: Path) -> Lab:

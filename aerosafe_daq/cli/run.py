@@ -19,8 +19,6 @@ import typer
 from ..orchestrator import runner
 from .common import ArgumentError, console, examples_epilog, reporting
 
-CLOCKS = runner.CLOCKS
-
 
 def register(root: typer.Typer) -> None:
     root.command("run", epilog=examples_epilog(
@@ -56,8 +54,8 @@ def run(
 ) -> None:
     """Run every trial of a protocol on its devices and record the session."""
     with reporting():
-        if clock not in CLOCKS:
-            raise ArgumentError(f"--clock {clock!r}: use one of {', '.join(CLOCKS)}")
+        if clock not in runner.CLOCKS:  # named as the option, before any file is read
+            raise ArgumentError(f"--clock {clock!r}: use one of {', '.join(runner.CLOCKS)}")
         if resume is not None:
             if protocol is not None or out is not None or devices is not None \
                     or placement_model is not None or cough_model is not None:

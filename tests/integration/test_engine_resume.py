@@ -28,33 +28,7 @@ SENSORS = ["pm-00", "pm-11", "pm-22"]
 
 @pytest.fixture
 def protocol(lab) -> Path:
-    lab.write("devices/fast.yaml", """
-    name: fast
-    sensors:
-      "*": {driver: sim}
-    cougher:
-      rover: {driver: sim, speed: 20 m/s}
-      fog: {driver: sim}
-      compressor: {driver: sim}
-    purifier:
-      rover: {driver: sim, speed: 20 m/s}
-      fan: {driver: sim, model: core-200s}
-    ac: {driver: sim}
-    """)
-    return lab.write("short.yaml", """
-    name: short
-    testbed: testbeds/chamber-3x3.yaml
-    devices: devices/fast.yaml
-    defaults:
-      baseline: 2 s
-      record: 3 s
-      settle: {until: none}
-      cough: {count: 1, duration: 0.5 s, fog: 0.5 s}
-    trials:
-      - trial: {cough_cell: [1, 1], orientation: N}
-      - trial: {cough_cell: [0, 1], orientation: E}
-      - trial: {cough_cell: [2, 1], orientation: S}
-    """)
+    return lab.short_protocol(baseline="2 s", record="3 s", fog="0.5 s")
 
 
 def _start(*args: str) -> subprocess.Popen:
