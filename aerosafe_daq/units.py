@@ -6,7 +6,7 @@ the edge only ever sees floats whose unit is in the name (``record_s``, ``flow_m
 =============  ===============  ==================================================
 kind           canonical unit   accepted units (case-sensitive where it matters)
 =============  ===============  ==================================================
-duration       s                ms, s, min, h (and sec, second(s), minute(s), hour(s))
+duration       s                ms, s, min, h, d (and sec, second(s), minute(s), hour(s), day(s))
 flow           m3/s             m3/s, m3/min, m3/h, L/s, L/min, L/h, cfm
 volume         m3               m3, L, mL, cm3, ft3
 concentration  ug/m3            ug/m3 (also µg/m3), ng/m3, mg/m3
@@ -35,6 +35,7 @@ UNITS: dict[str, dict[str, float]] = {
         "s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "seconds": 1.0,
         "min": 60.0, "mins": 60.0, "minute": 60.0, "minutes": 60.0,
         "h": 3600.0, "hr": 3600.0, "hrs": 3600.0, "hour": 3600.0, "hours": 3600.0,
+        "d": 86400.0, "day": 86400.0, "days": 86400.0,
     },
     "flow": {
         "m3/s": 1.0, "m3/min": 1 / 60, "m3/h": 1 / 3600,
@@ -112,6 +113,8 @@ def parse(text: object, kind: str, *, allow_negative: bool = False) -> float:
 def format_duration(seconds: float) -> str:
     """A short human form of a duration: ``"45 s"``, ``"2 min 30 s"``, ``"3 h 05 min"``."""
     seconds = float(seconds)
+    if not math.isfinite(seconds) or seconds >= 1e8:  # past three years: a number, not days
+        return f"{seconds:.3g} s"
     if seconds < 60:
         return f"{seconds:.3g} s"
     minutes, sec = divmod(round(seconds), 60)

@@ -9,7 +9,7 @@ from collections.abc import Iterator
 import typer
 from rich.console import Console
 
-from ..errors import AerosafeError, ProtocolError
+from ..errors import AerosafeError, ProtocolError, printable
 
 EXIT_USAGE = 2
 
@@ -43,8 +43,9 @@ def print_error(exc: AerosafeError) -> None:
     if isinstance(exc, ProtocolError):
         for problem in exc.problems:
             print(problem, file=sys.stderr)
-    else:
-        print(f"error: {exc}", file=sys.stderr)
+    else:  # one printable line: messages can quote device replies and file names
+        text = " ".join(printable(str(exc)).split("\n"))
+        print(f"error: {text}", file=sys.stderr)
 
 
 def parse_duration(text: str, option: str) -> float:

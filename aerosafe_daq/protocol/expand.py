@@ -13,7 +13,8 @@ import random
 from dataclasses import dataclass
 from typing import Any
 
-from ..errors import Problem
+from .. import units
+from ..errors import Problem, printable
 from .model import (
     AcSpec,
     CoughSpec,
@@ -66,29 +67,55 @@ class Expander:
         count = 0
         for i, entry in entries:
             if isinstance(entry, PromptEntry):
-                steps.append(Prompt(entry.prompt, i, count))
+                steps.append(Prompt(printable(entry.prompt), i, count))
                 continue
+            room = self.protocol.limits.trials - count
             if isinstance(entry, TrialEntry):
-                specs = self._explicit(i, entry)
+                specs = self._explicit(i, entry, room)
             else:
-                specs = self._sweep(i, entry)
+                specs = self._sweep(i, entry, room)
             for spec in specs:
                 steps.append(Trial(index=count, **spec))
                 count += 1
         return steps
 
-    def _explicit(self, i: int, entry: TrialEntry) -> list[dict]:
+    def _too_many(self, loc: Loc, what: str, count: int, room: int) -> bool:
+        """Whether ``count`` trials are more than the ``room`` left under ``limits.trials``
+        (a problem is recorded at ``loc`` when they are)."""
+        if count <= room:
+            return False
+        limit = self.protocol.limits.trials
+        self.problems.append(self.source.problem(loc, (
+            f"{what} {count} trials, more than limits.trials ({limit}) allows"
+            if room == limit else
+            f"{what} {count} trials, more than the {max(room, 0)} left under limits.trials "
+            f"({limit})") + "; raise limits.trials if the campaign is meant to be this large"))
+        return True
+
+    def _explicit(self, i: int, entry: TrialEntry, room: int) -> list[dict]:
+        if self._too_many(("trials", i, "repeats"), "this entry repeats to", entry.repeats, room):
+            return []
         values = _overlay(entry.trial, ("trials", i, "trial"))
         fields = self._resolve(values, ("trials", i, "trial"), in_sweep=False)
         if fields is None:
             return []
         return [dict(fields, entry=i, repeat=r) for r in range(entry.repeats)]
 
-    def _sweep(self, i: int, entry: SweepEntry) -> list[dict]:
+    def _sweep(self, i: int, entry: SweepEntry, room: int) -> list[dict]:
         sweep = entry.sweep
         base: Loc = ("trials", i, "sweep")
         names = sweep.factors
         combos: list[tuple[dict, tuple[int, ...]]] = []
+        bound = 1  # the combinations before any is skipped: checked before walking them
+        for name in names:
+            values = getattr(sweep, name)
+            cells = self.testbed.grid.rows * self.testbed.grid.cols
+            bound *= sum(cells if _expands(name, v) else 1 for v in values)
+        if self._too_many(base, "this sweep has", bound, self.protocol.limits.trials):
+            return []
+        runs_bound = min(bound, entry.sample or bound) * entry.repeats
+        if self._too_many(base, "this sweep expands to", runs_bound, room):
+            return []
 
         def walk(k: int, chosen: dict, levels: tuple[int, ...]) -> None:
             if k == len(names):
@@ -212,14 +239,31 @@ class Expander:
         if cough is not None and record < cough.span_s:
             self._problem(record_loc or cough_loc, f"record {record:g} s is shorter than the cough "
                           f"sequence ({cough.span_s:g} s)", entry_loc)
-        settle_spec, _ = self._get(values, "settle")
+        settle_spec, settle_loc = self._get(values, "settle")
         settle = (SettleRule("none") if settle_spec.until == "none" else
                   SettleRule("baseline", settle_spec.within, settle_spec.hold, settle_spec.timeout))
+        _, baseline_loc = self._get(values, "baseline")
+        phases = [("baseline", baseline, baseline_loc), ("record", record, record_loc)]
+        if settle_spec.until != "none":
+            phases += [("settle timeout", settle.timeout_s, _sub(settle_loc, "timeout")),
+                       ("settle hold", settle.hold_s, _sub(settle_loc, "hold"))]
+        if cough is not None:
+            phases.append(("cough sequence", cough.span_s, cough_loc))
+        self._check_durations(phases, entry_loc)
         if len(self.problems) > start:
             return None
         return dict(cough_cell=tuple(cell), orientation=orientation, ac=ac, purifier=purifier,
                     cough=cough, baseline_s=baseline, record_s=record, settle=settle,
                     layout=layout)
+
+    def _check_durations(self, phases: list[tuple[str, float, Loc | None]],
+                         entry_loc: Loc) -> None:
+        limit = self.protocol.limits.duration
+        for what, seconds, loc in phases:
+            if seconds > limit:
+                self._problem(loc, f"{what} {units.format_duration(seconds)} is longer than "
+                              f"limits.duration ({units.format_duration(limit)}); raise "
+                              "limits.duration if it is meant to be", entry_loc)
 
     def _check_cell(self, cell: Any, loc: Loc | None, layout: str, what: str, entry_loc: Loc,
                     skippable: bool) -> None:
@@ -283,6 +327,10 @@ class Expander:
                     break
             else:
                 merged[name], where[name] = builtin, None
+        if merged["count"] > self.protocol.limits.coughs:
+            self._problem(where["count"] or own_loc, f"cough count {merged['count']} is more "
+                          f"than limits.coughs ({self.protocol.limits.coughs})", entry_loc)
+            return None, own_loc
         cough = CoughSequence(merged["count"], merged["interval"], merged["duration"],
                               merged["fog"])
         for name, role, value in (("fog", "fog", cough.fog_s),
@@ -299,6 +347,12 @@ class Expander:
                           entry_loc)
             return None, own_loc
         return cough, own_loc or ("defaults", "cough")
+
+
+def _expands(name: str, value: Any) -> bool:
+    """Whether a sweep factor's value is ``all``: every accessible cell."""
+    return (name == "cough_cell" and value == "all") or (
+        name == "purifier" and getattr(value, "cell", None) == "all")
 
 
 def _overlay(spec: TrialSpec, loc: Loc) -> dict[str, tuple[Any, Loc]]:

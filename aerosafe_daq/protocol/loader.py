@@ -16,7 +16,7 @@ from typing import Any
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from .. import examples
-from ..errors import Problem, ProtocolError
+from ..errors import Problem, ProtocolError, snippet
 from .expand import Expander, check_all_cell
 from .model import Entry, Protocol
 from .plan import COUGHER_ROLES, Plan
@@ -31,7 +31,7 @@ _PLACEHOLDER_TRIALS = [{"prompt": "placeholder"}]
 def load_testbed(path: str | Path, name: str | None = None) -> Testbed:
     """Read and check a testbed file, or a shipped testbed by name (``chamber-3x3``)."""
     path = examples.resolve("testbed", path)
-    source = _mapping(read_yaml(path, name), "a testbed")
+    source = _mapping(read_yaml(path, name), "a testbed", Testbed)
     testbed, problems = validate(Testbed, source)
     if testbed is not None:
         problems += check_testbed(testbed, source)
@@ -70,7 +70,7 @@ def load_profile(path: str | Path, testbed: Testbed | None = None,
                  name: str | None = None) -> DeviceProfile:
     """Read and check a device profile, or a shipped one by name (``sim``, ``lab``)."""
     path = examples.resolve("devices", path)
-    source = _mapping(read_yaml(path, name), "a device profile")
+    source = _mapping(read_yaml(path, name), "a device profile", DeviceProfile)
     profile, problems = validate(DeviceProfile, source)
     if profile is not None:
         problems += check_profile(profile, source, testbed)
@@ -100,7 +100,7 @@ def load_protocol(path: str | Path, devices: str | Path | None = None) -> Plan:
     run --devices``); a relative path is taken from the current directory.
     """
     path = examples.resolve("protocol", path)
-    source = _mapping(read_yaml(path, str(path)), "a protocol")
+    source = _mapping(read_yaml(path, str(path)), "a protocol", Protocol)
     if devices is not None:
         source.data["devices"] = str(examples.resolve("devices", devices).resolve())
     protocol, problems = validate(Protocol, source)
@@ -245,7 +245,7 @@ def _problem(source: Source, error: dict, notes: dict) -> Problem:
         close, allowed = notes.get((id(source.get(path[:-1])), key), (None, []))
         hint = (f" (did you mean {close!r}?)" if close else
                 f" (allowed here: {', '.join(allowed)})" if allowed else "")
-        return source.problem(path, f"unknown key {key!r}{hint}", key=True)
+        return source.problem(path, f"unknown key {snippet(key)}{hint}", key=True)
     if kind == "missing":
         return source.problem(path, f"missing required key {loc[-1]!r}")
     if kind in ("value_error", "assertion_error"):
@@ -259,7 +259,7 @@ def _problem(source: Source, error: dict, notes: dict) -> Problem:
     elif kind == "union_tag_not_found":
         message = f"missing {tag!r}"
     elif kind == "literal_error":
-        message = f"{error['input']!r} is not {ctx.get('expected')}"
+        message = f"{snippet(error['input'])} is not {ctx.get('expected')}"
     elif kind in _MESSAGES:
         message = f"{_MESSAGES[kind]}, got {_show(error.get('input'))}"
     else:
@@ -275,16 +275,29 @@ def _dotted(path: tuple) -> str:
 
 
 def _show(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 40 else text[:37] + "..."
+    return snippet(value)
 
 
-def _mapping(source: Source, what: str) -> Source:
+def _mapping(source: Source, what: str, model: type[BaseModel]) -> Source:
+    """``source`` when it is a mapping with at least one of ``model``'s keys.
+
+    A file that is something else entirely (a password file, a log, a CSV) is refused in one
+    line that quotes none of it: listing its lines as unknown keys would print the file.
+    """
     if not isinstance(source.data, dict):
         kind = type(source.data).__name__
         raise ProtocolError([Problem(source.name, *source.where(()),
                                      f"expected {what}: a mapping of keys, found a {kind}")])
+    if source.data and not any(_has_key(model.model_fields, key) for key in source.data):
+        raise ProtocolError([Problem(
+            source.name, *source.where(()),
+            f"expected {what}: none of its {len(source.data)} keys is one "
+            f"({', '.join(model.model_fields)})")])
     return source
+
+
+def _has_key(fields: dict, key: Any) -> bool:
+    return isinstance(key, str) and key in fields
 
 
 def _raise(problems: list[Problem]) -> None:
@@ -292,9 +305,16 @@ def _raise(problems: list[Problem]) -> None:
         raise ProtocolError(problems)
 
 
+_HASHED_WHEN_SET = ("limits",)
+
+
 def _hash(protocol: Protocol, testbed: Testbed, profile: DeviceProfile, plan: Plan) -> str:
     resolved = {
-        "protocol": protocol.model_dump(mode="json"),
+        # fields added since the first release are hashed only when set, so that a session
+        # recorded before they existed still resumes
+        "protocol": protocol.model_dump(mode="json", exclude={
+            name for name in _HASHED_WHEN_SET
+            if getattr(protocol, name) == type(protocol).model_fields[name].default}),
         "testbed": testbed.model_dump(mode="json"),
         "devices": profile.model_dump(mode="json"),
         "order": [t.to_dict() for t in plan.trials],

@@ -200,6 +200,19 @@ Entry = Annotated[
 ]
 
 
+class Limits(Model):
+    """How large a protocol may grow before it is refused as a likely mistake (``repeats:
+    1000000``, ``record: 1e300 s``). A campaign meant to be that large raises them here."""
+
+    trials: PositiveInt = 10_000
+    """The most trials the whole protocol may expand to."""
+    duration: PositiveDuration = "24 h"
+    """The longest any one phase of a trial may be: baseline, record, the settle's timeout
+    and hold, a cough sequence."""
+    coughs: PositiveInt = 1000
+    """The most coughs one trial's sequence may have."""
+
+
 class Protocol(Model):
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$", max_length=80)]
     """Also names the session folder, so letters, digits, '.', '_' and '-' only."""
@@ -214,3 +227,4 @@ class Protocol(Model):
     ``respiratory``); the testbed's ``aerosol`` when unset. Real devices ignore it."""
     defaults: TrialSpec = TrialSpec()
     trials: Annotated[list[Entry], Field(min_length=1)]
+    limits: Limits = Limits()

@@ -15,7 +15,8 @@ from ruamel.yaml import YAML
 from ruamel.yaml.comments import CommentedMap, CommentedSeq, TaggedScalar
 from ruamel.yaml.error import MarkedYAMLError, YAMLError
 
-from ..errors import Problem, ProtocolError
+from ..errors import Problem, ProtocolError, snippet
+from ..files import FileProblem, read_bounded
 
 MAX_DEPTH = 64
 MAX_NODES = 200_000
@@ -90,13 +91,9 @@ def read_yaml(path: str | Path, name: str | None = None) -> Source:
     path = Path(path)
     name = name or str(path)
     try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise ProtocolError([Problem(name, 1, 1, "file not found")]) from None
-    except IsADirectoryError:
-        raise ProtocolError([Problem(name, 1, 1, "is a directory, not a YAML file")]) from None
-    except OSError as exc:
-        raise ProtocolError([Problem(name, 1, 1, f"cannot read: {exc.strerror}")]) from None
+        raw = read_bounded(path, MAX_BYTES)
+    except FileProblem as exc:
+        raise ProtocolError([Problem(name, 1, 1, str(exc))]) from None
     return parse_yaml(raw, path, name)
 
 
@@ -164,6 +161,10 @@ class _Converter:
         lc = getattr(node, "lc", None)
         if path == () and isinstance(getattr(lc, "line", None), int):
             self.source.values[()] = (lc.line + 1, (lc.col or 0) + 1)
+        tag = getattr(getattr(node, "tag", None), "value", None)
+        if tag is not None and isinstance(node, (TaggedScalar, CommentedMap, CommentedSeq)):
+            raise self.fail(path, f"unknown YAML tag {snippet(tag)}: write the value "
+                            "without it (durations are text such as \"3 s\")")
         if isinstance(node, CommentedMap):
             out: dict[Any, Any] = {}
             for key, value in node.items():
@@ -183,8 +184,6 @@ class _Converter:
                     self.source.values[child] = self.source.values.get(path, (1, 1))
                 items.append(self.convert(value, child, depth + 1, active))
             return items
-        if isinstance(node, TaggedScalar):
-            return str(node.value)
         return _plain_scalar(node)
 
     def _mark(self, node: CommentedMap, key: Any, child: Path_) -> None:
