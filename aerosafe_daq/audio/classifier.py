@@ -275,6 +275,8 @@ class CoughDetector:
 
     # ---- run folder -------------------------------------------------------------------
     def save(self, run_dir: Path, *, data: Sequence[str] = ()) -> Path:
+        from ..models.base import SHA256, file_sha256
+
         torch = need("torch", "ml", "the CNN cough model", error=ModelError)
         self._check_fitted()
         run_dir = Path(run_dir)
@@ -286,27 +288,39 @@ class CoughDetector:
                 "negatives": list(getattr(self, "negatives_", [])),
                 "package_version": __version__,
                 "software": software(),
-                "created": datetime.now(UTC).isoformat(timespec="seconds")}
+                "created": datetime.now(UTC).isoformat(timespec="seconds"),
+                SHA256: {WEIGHTS_PT: file_sha256(run_dir / WEIGHTS_PT)}}
         (run_dir / MODEL_JSON).write_text(json.dumps(meta, indent=2) + "\n")
         return run_dir
 
     @classmethod
     def load(cls, run_dir: Path) -> CoughDetector:
+        """The model of an ``aerosafe cough train`` run folder: weights.pt (its sha256 checked
+        against model.json, read with ``weights_only``) and nothing else."""
+        from ..models.base import BROKEN, SHA256, read_meta, refuse_pickles, verify_files
+
         torch = need("torch", "ml", "the CNN cough model", error=ModelError)
         run_dir = Path(run_dir)
-        try:
-            meta = json.loads((run_dir / MODEL_JSON).read_text())
-        except (OSError, ValueError) as exc:
-            raise ModelError(f"{run_dir}: not a cough model run folder ({exc})") from None
+        meta = read_meta(run_dir, "not a cough model run folder")
         if meta.get("format") != FORMAT:
             raise ModelError(f"{run_dir / MODEL_JSON}: format {meta.get('format')!r} is not "
                              f"{FORMAT!r}; train it with aerosafe cough train")
-        model = cls(**meta["params"], frontend=FrontEnd.from_dict(meta["frontend"]))
-        model.mean_, model.std_ = meta["mean"], meta["std"]
-        model.train_sources_ = meta["train_sources"]
-        model.negatives_ = meta.get("negatives", [])
-        model.net_ = build_net()
-        model.net_.load_state_dict(torch.load(run_dir / WEIGHTS_PT, weights_only=True))
+        refuse_pickles(run_dir, "train the model again into an empty folder")
+        if not isinstance(meta.get(SHA256), dict):
+            raise ModelError(f"{run_dir / MODEL_JSON}: records no sha256 of {WEIGHTS_PT} "
+                             "(saved by an older version): train it again")
+        verify_files(run_dir, meta[SHA256], (WEIGHTS_PT,), what="the CNN cough model",
+                     known=())
+        try:
+            model = cls(**meta["params"], frontend=FrontEnd.from_dict(meta["frontend"]))
+            model.mean_, model.std_ = meta["mean"], meta["std"]
+            model.train_sources_ = meta["train_sources"]
+            model.negatives_ = meta.get("negatives", [])
+            model.net_ = build_net()
+            model.net_.load_state_dict(torch.load(run_dir / WEIGHTS_PT, weights_only=True))
+        except BROKEN as exc:
+            raise ModelError(f"{run_dir}: a broken cough model ({type(exc).__name__}: {exc}); "
+                             "train it again") from exc
         model.net_.eval()
         return model
 

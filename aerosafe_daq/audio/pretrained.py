@@ -303,6 +303,8 @@ class YamnetCoughDetector:
 
     # ---- run folder -------------------------------------------------------------------
     def save(self, run_dir: Path, *, data: Sequence[str] = ()) -> Path:
+        from ..models.base import SHA256, file_sha256
+
         self._check_fitted()
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -320,7 +322,8 @@ class YamnetCoughDetector:
                 "data": list(data), "negatives": self.negatives_,
                 "package_version": __version__,
                 "software": software(),
-                "created": datetime.now(UTC).isoformat(timespec="seconds")}
+                "created": datetime.now(UTC).isoformat(timespec="seconds"),
+                SHA256: {HEAD_NPZ: file_sha256(run_dir / HEAD_NPZ)}}
         tmp = run_dir / (MODEL_JSON + ".tmp")
         tmp.write_text(json.dumps(meta, indent=2) + "\n")
         tmp.replace(run_dir / MODEL_JSON)
@@ -328,13 +331,22 @@ class YamnetCoughDetector:
 
     @classmethod
     def from_meta(cls, meta: dict[str, Any], run_dir: Path) -> YamnetCoughDetector:
-        """The model of a run folder whose ``model.json`` holds ``meta``."""
+        """The model of a run folder whose ``model.json`` holds ``meta``: head.npz (its sha256
+        checked against ``meta``, read without pickle) and nothing else."""
+        from ..models.base import SHA256, refuse_pickles, verify_files
+
         where = Path(run_dir) / HEAD_NPZ
+        refuse_pickles(Path(run_dir), "train the model again into an empty folder")
+        if not isinstance(meta.get(SHA256), dict):
+            raise ModelError(f"{Path(run_dir) / MODEL_JSON}: records no sha256 of {HEAD_NPZ} "
+                             "(saved by an older version): train it again")
+        verify_files(Path(run_dir), meta[SHA256], (HEAD_NPZ,), what="the YAMNet cough head",
+                     known=())
         try:
             model = cls(**meta["params"])
             model.head_shift_ = float(meta["head_shift"])
             model.prior_shift_ = float(meta["prior_shift"])
-            with np.load(where) as z:
+            with np.load(where, allow_pickle=False) as z:
                 model.mean_, model.scale_ = z["mean"], z["scale"]
                 model.layers_ = [(z[f"w{i}"], z[f"b{i}"]) for i in range(int(meta["layers"]))]
         except (OSError, KeyError, TypeError, ValueError) as exc:
@@ -404,13 +416,11 @@ def load_detector(run_dir: str | Path) -> Any:
     """The cough detector of an ``aerosafe cough train`` run folder, whichever model it
     holds: :class:`YamnetCoughDetector` or the from-scratch CNN
     (:class:`~.classifier.CoughDetector`)."""
+    from ..models.base import read_meta
     from . import classifier
 
     run_dir = Path(run_dir)
-    try:
-        meta = json.loads((run_dir / MODEL_JSON).read_text())
-    except (OSError, ValueError) as exc:
-        raise ModelError(f"{run_dir}: not a cough model run folder ({exc})") from None
+    meta = read_meta(run_dir, "not a cough model run folder")
     if meta.get("format") == FORMAT:
         return YamnetCoughDetector.from_meta(meta, run_dir)
     if meta.get("format") == classifier.FORMAT:

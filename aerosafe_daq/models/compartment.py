@@ -49,7 +49,7 @@ import numpy as np
 import pandas as pd
 from threadpoolctl import ThreadpoolController
 
-from .base import Estimator, ModelError, Progress, register
+from .base import RATES_JSON, WEIGHTS_NPZ, Estimator, ModelError, Progress, register
 from .data import HEADINGS, GridSpec, Normalization, Trials
 
 OFF = "off"
@@ -605,10 +605,13 @@ class CompartmentModel(Estimator):
         return {"x": self.x_, "states": np.array(self.layout_.states),
                 "jet": np.array(self.layout_.jet)}
 
+    def _files(self) -> tuple[str, ...]:
+        return (WEIGHTS_NPZ, RATES_JSON)
+
     def _save(self, run_dir: Path) -> None:
         super()._save(run_dir)
-        (run_dir / "rates.json").write_text(json.dumps({"rates": self.rates_, "fit": self.fit_},
-                                                       indent=2) + "\n")
+        (run_dir / RATES_JSON).write_text(json.dumps({"rates": self.rates_, "fit": self.fit_},
+                                                     indent=2) + "\n")
 
     def _load_state(self, run_dir: Path, state: dict[str, Any]) -> None:
         if "x" not in state:
@@ -616,7 +619,7 @@ class CompartmentModel(Estimator):
         self.layout_ = ParamLayout(tuple(str(s) for s in state["states"]), bool(state["jet"]))
         self.x_ = np.asarray(state["x"], dtype=float)
         self.rates_ = rates_to_dict(self.layout_, self.x_, self.grid_)
-        path = run_dir / "rates.json"
+        path = run_dir / RATES_JSON
         self.fit_ = json.loads(path.read_text()).get("fit", {}) if path.is_file() else {}
 
 

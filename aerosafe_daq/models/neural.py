@@ -54,6 +54,8 @@ import numpy as np
 import pandas as pd
 
 from .base import (
+    MODEL_NAME,
+    WEIGHTS_NPZ,
     WEIGHTS_PT,
     Estimator,
     ModelError,
@@ -402,9 +404,13 @@ class NeuralEstimator(Estimator):
                 "target_version": TARGET_VERSION,
                 "loss_history": np.asarray(self.loss_history_, dtype=float)}
 
+    def _files(self) -> tuple[str, ...]:
+        nested = (f"{COMPARTMENT_DIR}/{MODEL_NAME}",) if self.uses_compartment else ()
+        return (WEIGHTS_NPZ, WEIGHTS_PT, *nested)
+
     def _save(self, run_dir: Path) -> None:
         """weights.pt, weights.npz (sizes, loss history) and, for a hybrid, its compartment
-        model in ``compartment/``."""
+        model in ``compartment/`` (its model.json's sha256 recorded in ours)."""
         super()._save(run_dir)
         if self.uses_compartment:
             save_model(self.compartment_, Path(run_dir) / COMPARTMENT_DIR)

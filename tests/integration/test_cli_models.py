@@ -39,7 +39,7 @@ def invoke(*args: str):
 def test_train_saves_a_run_folder_that_scores_on_the_data(trained, data):
     meta = json.loads((trained / "model.json").read_text())
     assert meta["name"] == "dtr" and meta["grid"]["rows"] == 3
-    assert (trained / "model.joblib").is_file()
+    assert (trained / "weights.npz").is_file() and not (trained / "model.joblib").exists()
     result = invoke("evaluate", "score", str(trained), "--data", str(data), "--json")
     assert result.exit_code == 0, result.output
     scores = json.loads(result.stdout)

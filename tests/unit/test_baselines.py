@@ -108,7 +108,8 @@ def test_a_saved_baseline_predicts_the_same_after_loading(data, tmp_path):
     train, test = data
     model = make("gbr", max_iter=10).fit(train)
     save_model(model, tmp_path / "run")
-    assert (tmp_path / "run" / "model.joblib").is_file()
+    assert (tmp_path / "run" / "weights.npz").is_file()
+    assert not (tmp_path / "run" / "model.joblib").exists()
     again = load_model(tmp_path / "run", grid=GRID)
     assert again.get_params() == model.get_params()
     assert np.allclose(again.predict(test.conditions), model.predict(test.conditions))

@@ -6,6 +6,8 @@ The trials come from a known compartment model; the hybrids get a deliberately w
 
 from __future__ import annotations
 
+import hashlib
+import json
 import pickle
 import sys
 
@@ -192,6 +194,10 @@ def test_a_model_saved_with_the_old_linear_target_is_refused(train, tmp_path):
     arrays = dict(np.load(path))
     del arrays["target_version"]
     np.savez(path, **arrays)
+    meta_path = tmp_path / "old" / "model.json"  # as the older version saved it, hashed
+    meta = json.loads(meta_path.read_text())
+    meta["sha256"]["weights.npz"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    meta_path.write_text(json.dumps(meta))
     with pytest.raises(ModelError, match="older version"):
         load_model(tmp_path / "old")
 
