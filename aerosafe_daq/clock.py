@@ -74,3 +74,15 @@ class SimClock:
             raise ValueError(f"cannot go back in time ({seconds} s)")
         with self._lock:
             self._now_ns += round(seconds * 1e9)
+
+    def continue_after(self, epoch_ns: int, gap_s: float = 1.0) -> None:
+        """Move the epoch so that now is at least ``gap_s`` after ``epoch_ns`` (UTC ns).
+
+        A resumed session's virtual time carries on after the last stamp of its recording: the
+        first run's virtual time ran ahead of the wall clock, so a fresh epoch (the wall time
+        now) would stamp the new run before the old one. Only ever moves the epoch forward.
+        """
+        target = int(epoch_ns) + round(gap_s * 1e9)
+        with self._lock:
+            if self.epoch_ns + self._now_ns < target:
+                self.epoch_ns = target - self._now_ns

@@ -18,7 +18,12 @@ def register(root: typer.Typer) -> None:
 
 
 def recover(session: Path = typer.Argument(..., help="The session folder.")) -> None:
-    """Salvage a torn recording.mcap (the run was killed) and rebuild the Parquet tables."""
+    """Salvage a torn recording.mcap (the run was killed) and rebuild the Parquet tables.
+
+    A table the salvage would make worse (fewer rows, a done trial torn) is kept, the salvage
+    left beside it as NAME.recovered.parquet; what is replaced is kept in previous/<time>/.
+    Nothing readable in the recording: exit 2, nothing touched.
+    """
     with reporting():
         from ..recording import recover as salvage
 
@@ -37,6 +42,13 @@ def recover(session: Path = typer.Argument(..., help="The session folder.")) -> 
         print(f"rebuilt {len(summary.audio_files)} audio file(s) in {session / 'audio'}")
     if summary.audio_problem:
         print(f"audio: {summary.audio_problem}")
+    for placed in summary.placed:
+        if placed.outcome == "kept":
+            beside = f"; the salvage is in {placed.aside}" if placed.aside else ""
+            print(f"kept {session / placed.name}: {placed.why}{beside}")
+    if summary.previous is not None:
+        replaced = ", ".join(p.name for p in summary.placed if p.outcome == "replaced")
+        print(f"replaced {replaced}; the earlier copies are kept in {summary.previous}")
     ledger = session / "ledger.jsonl"
     if ledger.exists():
         from ..orchestrator import read_ledger

@@ -226,6 +226,8 @@ def execute(plan: Plan, out: Path | None, clock_mode: str, given: dict, *, resum
     if resume and not todo:
         say(f"session {session}: every trial is done or skipped; nothing to resume")
         return report
+    if resume:
+        _continue_clock(clock, session)
     status.update(session=str(session))
     engine = None
     with _signals(lambda: engine, pause_on_interrupt), contextlib.ExitStack() as stack:
@@ -250,8 +252,9 @@ def execute(plan: Plan, out: Path | None, clock_mode: str, given: dict, *, resum
                                  if node.users}
             live = _live_view(stack, testbed, session, "microphone" in opened, say) \
                 if view else None
-            recorder = stack.enter_context(Recorder(session, meta=meta, clock=clock,
-                                                    resume=resume))
+            recorder = stack.enter_context(Recorder(
+                session, meta=meta, clock=clock, resume=resume,
+                attempt_of=lambda trial: ledger.state.attempts.get(trial)))
             for link in remote:  # nodes going offline and back, clock probes: events
                 link.listeners.append(lambda source, kind, value, host_ns, r=recorder:
                                       r.event(source, kind, value, host_ns=host_ns))
@@ -282,6 +285,19 @@ def execute(plan: Plan, out: Path | None, clock_mode: str, given: dict, *, resum
     if engine is not None:
         report.outcomes = list(engine.outcomes)
     return report
+
+
+def _continue_clock(clock, session: Path) -> None:
+    """A resumed session's virtual time goes on after its recording's last stamp (a fresh
+    sim clock starts at the wall time, which the first run's virtual time ran ahead of).
+    The real clock is the host's and is left as it is."""
+    from ..clock import SimClock
+    from ..recording.salvage import last_stamp_ns
+
+    if isinstance(clock, SimClock):
+        last = last_stamp_ns(session)
+        if last is not None:
+            clock.continue_after(last)
 
 
 # -- the operator at a terminal ------------------------------------------------------------------

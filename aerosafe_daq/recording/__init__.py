@@ -4,7 +4,8 @@
   every 0.5 s on a writer thread; ``pm/events/trials.parquet`` at each trial's end;
   ``session.json``).
 - :func:`recover` turns a torn ``recording.mcap`` (killed process) into a finished one and
-  rebuilds the tables.
+  rebuilds the tables, replacing none with a worse one (what it replaces goes to
+  ``previous/``).
 - :class:`Session` and :class:`Dataset` read sessions back as pandas frames.
 """
 

@@ -63,39 +63,73 @@ def build_tables(session: str, pm_rows: list[tuple], event_rows: list[tuple], *,
     """The pm, events and trials tables from recorded rows (``aerosafe recover``).
 
     ``pm_rows``: ``(sensor, trial, log_ns, values)``; ``event_rows``: ``(log_ns, trial,
-    source, kind, value)``. Trials come from the ``engine`` events ``trial_start`` (its value
-    is ``Trial.to_dict()``), ``cough`` (the first is ``t = 0``) and ``trial_end``; a trial with
-    no end gets ``open_status``. A trial that started more than once (a resumed session runs
-    a cut-short trial again) is its last attempt: its row and its pm samples are those of the
-    last ``trial_start`` on (the earlier attempts stay in events and the MCAP). Samples outside
-    any trial stay in the MCAP only.
+    source, kind, value)`` in the order they were recorded (the MCAP's file order). Trials
+    come from the ``engine`` events ``trial_start`` (its value is ``Trial.to_dict()`` and,
+    since resume numbers them, the ``attempt``), ``cough`` (the first is ``t = 0``) and
+    ``trial_end``; a trial with no end gets ``open_status``. A trial that started more than
+    once (a resumed session runs a cut-short trial again) is its last attempt, by attempt
+    number: its row and its pm samples are that attempt's (the earlier attempts stay in
+    events and the MCAP). Samples outside any trial stay in the MCAP only.
     """
     trials = trial_records(event_rows, open_status)
-    began = {k: v["start"] for k, v in trials.items() if v["attempts"] > 1}
-    rows = [r for r in pm_rows if r[1] is not None and r[2] >= began.get(r[1], r[2])]
+    windows = {k: attempt_window(v) for k, v in trials.items() if v["attempts"] > 1}
+    rows = [r for r in pm_rows if r[1] is not None
+            and (r[1] not in windows or _within(r[2], windows[r[1]]))]
     return pm_table(session, rows, trials), events_table(event_rows), trials_table(trials)
 
 
 def trial_records(event_rows: list[tuple], open_status: str = "running"
                   ) -> dict[int, dict[str, Any]]:
-    """One trials-table record per trial (its last attempt), from the engine's events."""
-    trials: dict[int, dict[str, Any]] = {}
-    for log, trial, source, kind, value in sorted(event_rows, key=lambda r: r[0]):
+    """One trials-table record per trial (its last attempt), from the engine's events.
+
+    ``event_rows`` are taken in the order they were recorded, not sorted by time: a cough or
+    a trial end belongs to its trial's latest start before it. The attempt kept is the one
+    with the highest ``attempt`` number (a recording made before attempts were numbered:
+    the last one recorded), whatever its times say; ``attempt_starts`` lists every
+    attempt's start (see :func:`attempt_window`).
+    """
+    attempts: dict[int, list[dict[str, Any]]] = {}
+    for log, trial, source, kind, value in event_rows:
         if source != "engine" or trial is None:
             continue
         if kind == "trial_start":
-            attempts = trials[trial]["attempts"] + 1 if trial in trials else 1
-            trials[trial] = {"trial": trial, **_trial_conditions(value or {}),
-                             "status": open_status, "start": log, "cough_time": None,
-                             "end": None, "attempts": attempts, "note": None}
-        elif trial in trials and kind == "cough" and trials[trial]["cough_time"] is None:
-            trials[trial]["cough_time"] = log
-        elif trial in trials and kind == "trial_end":
-            value = value or {}
-            extra = {k: v for k, v in (value.get("conditions") or {}).items()
-                     if k in TRIALS_TABLE.names}
-            trials[trial].update(extra, end=log, status=value.get("status", "done"))
+            value = value if isinstance(value, dict) else {}
+            seen = attempts.setdefault(trial, [])
+            number = value.get("attempt")
+            if not isinstance(number, int) or isinstance(number, bool):
+                number = seen[-1]["attempt"] + 1 if seen else 1
+            seen.append({"trial": trial, **_trial_conditions(value), "status": open_status,
+                         "start": log, "cough_time": None, "end": None, "attempt": number,
+                         "note": None})
+        elif trial in attempts:
+            current = attempts[trial][-1]
+            if kind == "cough" and current["cough_time"] is None:
+                current["cough_time"] = log
+            elif kind == "trial_end":
+                value = value if isinstance(value, dict) else {}
+                extra = {k: v for k, v in (value.get("conditions") or {}).items()
+                         if k in TRIALS_TABLE.names}
+                current.update(extra, end=log, status=value.get("status", "done"))
+    trials: dict[int, dict[str, Any]] = {}
+    for trial, seen in attempts.items():
+        last = max(range(len(seen)), key=lambda i: (seen[i]["attempt"], i))
+        trials[trial] = {**seen[last], "attempts": max(len(seen), seen[last]["attempt"]),
+                         "attempt_starts": [a["start"] for a in seen]}
     return trials
+
+
+def attempt_window(record: dict[str, Any]) -> tuple[int, int | None]:
+    """``[start, stop)`` (epoch ns) of the samples of a trial record's attempt: from its
+    start to the next start of another attempt of the trial, if one began later (a resumed
+    clock that went back in time); ``stop`` None: no such attempt."""
+    start = record["start"]
+    later = [s for s in record.get("attempt_starts", ()) if s > start]
+    return start, min(later) if later else None
+
+
+def _within(log_ns: int, window: tuple[int, int | None]) -> bool:
+    start, stop = window
+    return log_ns >= start and (stop is None or log_ns < stop)
 
 
 def finished_trial_rows(pm_rows: list[tuple], event_rows: list[tuple]
@@ -103,9 +137,10 @@ def finished_trial_rows(pm_rows: list[tuple], event_rows: list[tuple]
     """The pm rows of each trial whose last attempt ended, in the order they ended."""
     trials = trial_records(event_rows)
     ended = sorted((v["end"], k) for k, v in trials.items() if v["end"] is not None)
+    windows = {k: attempt_window(trials[k]) for _, k in ended}
     by_trial: dict[int, list[tuple]] = {k: [] for _, k in ended}
     for row in pm_rows:
-        if row[1] in by_trial and row[2] >= trials[row[1]]["start"]:
+        if row[1] in by_trial and _within(row[2], windows[row[1]]):
             by_trial[row[1]].append(row)
     return [(k, by_trial[k]) for _, k in ended]
 

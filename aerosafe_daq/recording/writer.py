@@ -47,6 +47,7 @@ from .export import (
     finished_trial_rows,
     iso_utc,
     session_meta,
+    trial_records,
     write_json_atomic,
 )
 from .reader import Message
@@ -95,15 +96,16 @@ class Recorder:
     """Writes one session folder: ``recording.mcap`` live, tables and ``session.json``.
 
     ``meta`` is what the caller knows (protocol, protocol_hash, testbed, device_profile,
-    sensors, operator, seed); secrets are removed before it is written. Use as a context
-    manager, or call :meth:`finish`.
+    sensors, operator, seed); secrets are removed before it is written. ``attempt_of(trial)``
+    is the attempt number the run's ledger gave the trial's latest start (None: count them
+    here). Use as a context manager, or call :meth:`finish`.
     """
 
     def __init__(self, session_dir: str | Path, *, meta: dict[str, Any] | None = None,
                  session_id: str | None = None, clock: Clock | None = None,
                  queue_size: int = 20000, flush_interval_s: float = 0.5,
                  chunk_size_bytes: int = 1 << 20, control_timeout_s: float = 10.0,
-                 resume: bool = False):
+                 resume: bool = False, attempt_of: Callable[[int], int | None] | None = None):
         self.dir = Path(session_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.path = self.dir / MCAP_NAME
@@ -126,6 +128,9 @@ class Recorder:
         """CPU seconds the writer thread has used (updated at each flush)."""
         self._trial: int | None = None
         self._order: list[int] = []
+        self._attempts: dict[int, int] = {}
+        """The attempt number each trial's latest ``trial_start`` carried."""
+        self._attempt_of = attempt_of
         self._pm_open: dict[int, list[tuple]] = {}
         """pm table rows of each trial started and not yet ended (its current attempt)."""
         self._pm_ended: list[tuple[int, list[tuple]]] = []
@@ -169,8 +174,8 @@ class Recorder:
             rows.add(topic, log_ns, data, SCHEMAS[kind]["title"])
         self._event_rows = rows.events
         self._pm_ended = finished_trial_rows(rows.pm, rows.events)  # the rest run again
-        self._order = [r[1] for r in sorted(rows.events, key=lambda r: r[0])
-                       if r[2] == "engine" and r[3] == "trial_start"]
+        self._order = [r[1] for r in rows.events if r[2] == "engine" and r[3] == "trial_start"]
+        self._attempts = {k: v["attempts"] for k, v in trial_records(rows.events).items()}
         self._mcap.flush()
         self._file.flush()
         os.fsync(self._file.fileno())
@@ -251,11 +256,22 @@ class Recorder:
 
     # -- control: the engine's calls, which wait (bounded) ----------------------------------
     def begin_trial(self, trial: Any, *, host_ns: int | None = None) -> None:
-        """Start ``trial`` (a ``protocol.plan.Trial``): later samples belong to it."""
+        """Start ``trial`` (a ``protocol.plan.Trial``): later samples belong to it.
+
+        The ``trial_start`` event's value is ``trial.to_dict()`` with its ``attempt``: the
+        number ``attempt_of(index)`` gives (the ledger's), else one more than the recording
+        holds; the tables keep each trial's highest-numbered attempt.
+        """
         index = int(trial.index)
         host_ns = self.clock.monotonic_ns() if host_ns is None else host_ns
+        attempt = self._attempts.get(index, 0) + 1
+        given = self._attempt_of(index) if self._attempt_of is not None else None
+        if given is not None:
+            attempt = max(attempt, int(given))
+        self._attempts[index] = attempt
         self._trial = index  # before the event: no sample of this trial goes untagged
-        self._control(("event", "engine", "trial_start", trial.to_dict(), index, host_ns))
+        self._control(("event", "engine", "trial_start", {**trial.to_dict(), "attempt": attempt},
+                       index, host_ns))
         self._order.append(index)
 
     def mark_cough(self, *, host_ns: int | None = None, number: int = 1) -> None:

@@ -90,12 +90,16 @@ def test_sigkill_mid_trial_then_recover_then_resume_finishes_without_repeats(pro
     finished = Session(session)
     trials = finished.trials.sort_values("trial")
     assert list(trials["status"]) == ["done"] * 3 and list(trials["attempts"]) == [1, 2, 1]
+    assert trials[["start", "cough_time", "end"]].notna().all().all()
     pm = finished.pm
     assert not pm.duplicated(["sensor", "time"]).any()
-    for (_, _), rows in pm.groupby(["trial", "sensor"]):
+    starts = trials.set_index("trial")["start"]
+    for (trial, _), rows in pm.groupby(["trial", "sensor"]):
         t = rows["t"].to_numpy()
         # each trial whole, at 1 Hz: from its baseline (-2.5 s) to its record's end (3 s)
         assert t.min() <= -1.5 and t.max() >= 2.0 and len(t) >= 5
+        assert rows["t"].is_monotonic_increasing and t.min() >= -3.5  # its last attempt's
+        assert (rows["time"] >= starts[trial]).all()
     after = _pm_log_times(session / "recording.mcap")  # the one MCAP holds both runs
     for sensor in SENSORS:
         assert set(recovered[sensor]) <= set(after[sensor])
