@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 from ruamel.yaml import YAML
 
+from aerosafe_daq.agent import TOKEN_ENV
 from aerosafe_daq.agent.backends import SimBackend
 from aerosafe_daq.agent.server import AgentServer
 from aerosafe_daq.protocol import load_testbed
@@ -69,6 +70,8 @@ CHANNEL_OF_ROLE = {"cougher.fog": FOG_CHANNEL, "cougher.compressor": VALVE_CHANN
 AGENTS = ("cougher", "purifier")
 EMAIL = "lab.operator@example.org"
 PASSWORD = "fake-password-for-the-local-emulator"
+AGENT_TOKEN = "a9e7" * 16
+"""The rover agents' token (both agents share it, as a lab's may); in :attr:`EmulatedLab.env`."""
 PURIFIER_NAME = "Lab purifier"
 MIC_SAMPLERATE, MIC_CHANNELS, MIC_SECONDS = 16000, 4, 10
 
@@ -208,7 +211,7 @@ class EmulatedLab:
             rover = _Rover(self.testbed, agent, self._link, self.rover_speed_m_per_s)
             self._rovers[agent] = rover
             self.agents[agent] = self._stack.enter_context(
-                AgentServer(rover, "127.0.0.1", 0).start())
+                AgentServer(rover, "127.0.0.1", 0, token=AGENT_TOKEN).start())
         self.cloud = self._stack.enter_context(VesyncCloud())
         self.cloud.add_account(EMAIL, PASSWORD)
         self.purifier_cid = self.cloud.add_purifier(EMAIL, name=PURIFIER_NAME).cid
@@ -220,6 +223,7 @@ class EmulatedLab:
             home.mkdir(exist_ok=True)
             samples = pattern(MIC_SAMPLERATE * MIC_SECONDS, MIC_CHANNELS)
             self.env = self._stack.enter_context(fake_alsa_mic(home, samples)).env
+        self.env = {**self.env, TOKEN_ENV: AGENT_TOKEN}
         self.profile_path.parent.mkdir(parents=True, exist_ok=True)
         with self.profile_path.open("w") as out:
             writer = YAML(typ="safe", pure=True)

@@ -12,6 +12,11 @@ Options:
 
 - ``users={"node": "secret", ...}``: a password file (``mosquitto_passwd``) and no anonymous
   clients; a wrong password gets CONNACK "not authorized";
+- ``acl=LAB_ACL``: an ACL file, here the one docs/multi-host.md gives a lab (the engine may
+  command every node; a node, whose user name is its ``--name``, may only say things on its
+  own topics and hear its own commands); :func:`lab_broker` is a broker set up so, with a user
+  for the engine and for each node name the tests use, and :meth:`Broker.login` the
+  environment (user, password, node key) a process of that user needs;
 - ``tls=True``: a throwaway CA and a server certificate for 127.0.0.1 and localhost, made
   with the ``openssl`` CLI; the one listener speaks TLS only and :attr:`Broker.ca_path` is
   what a client trusts (paho: ``client.tls_set(ca_certs=broker.ca_path)``).
@@ -51,6 +56,28 @@ from pathlib import Path
 HOST = "127.0.0.1"
 START_TIMEOUT_S = 10.0
 STOP_TIMEOUT_S = 5.0
+ENGINE_USER = "engine"
+NODE_KEY = "5e1f" * 16
+"""The lab's node key in the tests (64 hex digits, as ``openssl rand -hex 32`` makes)."""
+LAB_NODES = ("bench", "other", "pi-relays", "pi-rover", "pi-sensors", "pi-cougher")
+LAB_ACL = """\
+# the engine: commands to every node, everything the nodes say, its own presence
+user engine
+topic write aerosafe/node/+/cmd
+topic read aerosafe/node/+/status
+topic read aerosafe/node/+/pm/#
+topic read aerosafe/node/+/event
+topic read aerosafe/node/+/reply/#
+topic readwrite aerosafe/engine/+/status
+
+# every node, its user name its --name: its own topics only, and the engines' presence
+pattern readwrite aerosafe/node/%u/status
+pattern write aerosafe/node/%u/pm/#
+pattern write aerosafe/node/%u/event
+pattern readwrite aerosafe/node/%u/reply/#
+pattern readwrite aerosafe/node/%u/cmd
+pattern read aerosafe/engine/+/status
+"""
 
 
 def mosquitto_path() -> str | None:
@@ -81,7 +108,7 @@ class Broker:
     """One mosquitto process on ``127.0.0.1:<port>``, its files in ``folder``."""
 
     def __init__(self, folder: Path, *, users: dict[str, str] | None = None,
-                 tls: bool = False):
+                 tls: bool = False, acl: str | None = None):
         executable = mosquitto_path()
         if executable is None:
             raise FileNotFoundError("mosquitto is not installed (Debian package mosquitto)")
@@ -90,6 +117,8 @@ class Broker:
         self.folder.mkdir(parents=True, exist_ok=True)
         self.users = dict(users) if users is not None else None
         self.tls = tls
+        self.acl = acl
+        self.acl_path = self.folder / "acl" if acl is not None else None
         self.port = free_port()
         self.config_path = self.folder / "mosquitto.conf"
         self.log_path = self.folder / "mosquitto.log"
@@ -108,6 +137,13 @@ class Broker:
     @property
     def url(self) -> str:
         return f"{'mqtts' if self.tls else 'mqtt'}://{HOST}:{self.port}"
+
+    def login(self, user: str, *, key: str | None = NODE_KEY) -> dict[str, str]:
+        """The environment of a process that logs in as ``user`` (and holds the node key)."""
+        from aerosafe_daq.remote import wire
+
+        env = {wire.USERNAME_ENV: user, wire.PASSWORD_ENV: (self.users or {})[user]}
+        return env | ({wire.KEY_ENV: key} if key else {})
 
     @property
     def running(self) -> bool:
@@ -205,6 +241,11 @@ class Broker:
         else:
             self._write_passwords()
             lines += ["allow_anonymous false", f"password_file {self.password_path}"]
+        if self.acl is not None:
+            assert self.acl_path is not None
+            self.acl_path.write_text(self.acl)
+            self.acl_path.chmod(0o600)
+            lines.append(f"acl_file {self.acl_path}")
         if self.tls:
             ca, cert, key = self._write_certificates()
             self.ca_path = ca
@@ -247,6 +288,13 @@ class Broker:
         return ca, cert, key
 
 
+def lab_broker(folder: Path, nodes: tuple[str, ...] = LAB_NODES, **options) -> Broker:
+    """A broker (not started) as a lab's: no anonymous clients, :data:`LAB_ACL`, a user for the
+    engine and one for each of ``nodes`` (its password its name backwards)."""
+    users = {ENGINE_USER: "engine-secret", **{name: name[::-1] + "-pw" for name in nodes}}
+    return Broker(folder, users=users, acl=LAB_ACL, **options)
+
+
 def openssl(args: list) -> None:
     done = subprocess.run(["openssl", *map(str, args)], capture_output=True, text=True)
     if done.returncode != 0:
@@ -276,8 +324,10 @@ class NodeProcess:
     SIGKILL (the broker publishes its will). ``lines`` is everything it printed."""
 
     def __init__(self, name: str, profile: Path, broker_url: str, *args: str,
-                 light: bool = False):
+                 light: bool = False, env: dict[str, str] | None = None):
         self.name = name
+        self.env = {**os.environ, **(env or {})}
+        """Its environment: ours, with ``env`` over it (its broker login, the node key)."""
         # light: as the node install runs it, with pandas, scipy & co. absent (light_node.py)
         runner = [str(Path(__file__).with_name("light_node.py"))] if light else [
             "-m", "aerosafe_daq"]
@@ -289,7 +339,7 @@ class NodeProcess:
     def start(self, timeout_s: float = 60.0) -> NodeProcess:
         self.proc = subprocess.Popen(self.command, cwd=REPO, stdin=subprocess.DEVNULL,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True)
+                                     text=True, env=self.env)
         online = threading.Event()
         threading.Thread(target=self._read, args=(self.proc, online), daemon=True).start()
         if not online.wait(timeout_s):

@@ -4,8 +4,12 @@ Newline-delimited JSON over TCP or a serial port. This module holds the framing 
 message vocabulary used by the agent (:mod:`aerosafe_daq.agent.server`, ``aerosafe agent``)
 and by the client (:class:`aerosafe_daq.devices.rover.AgentRover`), so the two cannot drift:
 
->>> parse_request(b'{"id": 7, "cmd": "goto", "cell": [1, 2], "heading": "N"}')
+>>> parse_request(b'{"id": 7, "cmd": "goto", "cell": [1, 2], "heading": "N", "token": "t"}')
 Request(id=7, cmd='goto', args={'cell': (1, 2), 'heading': 'N'})
+
+Every request carries the agent's token, a shared secret: the agent writes one (readable by
+its user only) the first time it runs, and the engine's host reads a copy of it from the file
+``AEROSAFE_AGENT_TOKEN_FILE`` names (or the token itself from ``AEROSAFE_AGENT_TOKEN``).
 
 The server itself lives in :mod:`aerosafe_daq.agent.server` (imported on demand).
 """
@@ -14,7 +18,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import secrets
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from ..datatypes import Pose
@@ -27,7 +35,11 @@ DEFAULT_PORT = 7300
 HEADINGS = ("N", "E", "S", "W")
 MAX_TIMEOUT_S = 3600.0
 ERROR_CODES = ("bad_request", "unknown_cmd", "unreachable_cell", "blocked", "timeout", "busy",
-               "stopped", "internal")
+               "stopped", "internal", "unauthorized", "too_many_clients")
+TOKEN_ENV, TOKEN_FILE_ENV = "AEROSAFE_AGENT_TOKEN", "AEROSAFE_AGENT_TOKEN_FILE"
+DEFAULT_TOKEN_FILE = "~/.config/aerosafe/agent-token"
+"""Where ``aerosafe agent`` keeps its token (written, mode 600, when missing)."""
+MIN_TOKEN_CHARS = 32
 _ARGS: dict[str, dict[str, bool]] = {  # command -> {argument: required}
     "goto": {"cell": True, "heading": True, "timeout_s": False},
     "pose": {},
@@ -56,6 +68,8 @@ class Request:
     id: int
     cmd: str
     args: dict[str, Any] = field(default_factory=dict)
+    token: str | None = field(default=None, repr=False)
+    """The token the request carried (checked by the agent, never shown)."""
 
 
 def parse_request(line: bytes | None) -> Request | None:
@@ -86,7 +100,8 @@ def parse_request(line: bytes | None) -> Request | None:
         known = ", ".join(COMMANDS)
         raise CommandError("unknown_cmd", f"unknown cmd {_show(cmd)} (known: {known})", rid)
     allowed = _ARGS[cmd]
-    args = {k: v for k, v in message.items() if k not in ("id", "cmd")}
+    token = message.get("token")
+    args = {k: v for k, v in message.items() if k not in ("id", "cmd", "token")}
     extra = sorted(set(args) - set(allowed))
     if extra:
         raise CommandError("bad_request", f"{cmd} takes no argument {', '.join(extra)} "
@@ -96,7 +111,7 @@ def parse_request(line: bytes | None) -> Request | None:
         raise CommandError("bad_request", f"{cmd} needs {', '.join(missing)}", rid)
     if cmd == "goto":
         args = _goto_args(args, rid)
-    return Request(rid, cmd, args)
+    return Request(rid, cmd, args, token if isinstance(token, str) else None)
 
 
 def _goto_args(args: dict[str, Any], rid: int) -> dict[str, Any]:
@@ -116,6 +131,52 @@ def _goto_args(args: dict[str, Any], rid: int) -> dict[str, Any]:
                                f"and at most {MAX_TIMEOUT_S:g}, got {_show(timeout_s)}", rid)
         checked["timeout_s"] = float(timeout_s)
     return checked
+
+
+def load_token(environ: Mapping[str, str], token_file: str | None = None) -> str | None:
+    """The client's copy of the agent token: ``token_file``, else the file
+    ``AEROSAFE_AGENT_TOKEN_FILE`` names, else ``AEROSAFE_AGENT_TOKEN``; None when none is."""
+    path = token_file or environ.get(TOKEN_FILE_ENV)
+    if path:
+        return read_token_file(Path(path).expanduser())
+    token = (environ.get(TOKEN_ENV) or "").strip()
+    return token or None
+
+
+def agent_token(path: Path) -> tuple[str, bool]:
+    """The agent's token from ``path``, written there first (a new random one, mode 600, its
+    folder 700) when there is none; (token, whether it was new)."""
+    if path.exists():
+        return read_token_file(path), False
+    try:
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except OSError as exc:
+        raise AgentConfigError(f"cannot write the agent token to {path}: {exc.strerror}; "
+                               "give --token-file a path this user may write") from None
+    token = secrets.token_hex(32)
+    with os.fdopen(fd, "w") as out:
+        out.write(token + "\n")
+    return token, True
+
+
+def read_token_file(path: Path) -> str:
+    """A token file's text; AgentConfigError when others may read it, it is too short or
+    cannot be read (the token is never shown)."""
+    try:
+        mode = path.stat().st_mode & 0o777
+        text = path.read_text().strip()
+    except OSError as exc:
+        raise AgentConfigError(f"agent token file {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise AgentConfigError(f"agent token file {path} is not text") from None
+    if mode & 0o077:
+        raise AgentConfigError(f"agent token file {path} can be read by other users (mode "
+                               f"{mode:o}); chmod 600 {path}")
+    if len(text) < MIN_TOKEN_CHARS:
+        raise AgentConfigError(f"agent token file {path}: the token is shorter than "
+                               f"{MIN_TOKEN_CHARS} characters (make one: openssl rand -hex 32)")
+    return text
 
 
 def _show(value: Any) -> str:

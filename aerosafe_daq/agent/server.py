@@ -2,14 +2,20 @@
 
 One :class:`Agent` per rover holds the protocol's logic and its motion backend (see
 :mod:`aerosafe_daq.agent.backends`); a transport feeds it lines: :class:`AgentServer` (TCP, a
-thread per connection) or :class:`SerialAgentServer` (one serial port). A ``goto`` runs in its
-own thread so the connection keeps reading: ``stop``, ``pose`` and ``ping`` are answered while
-the rover drives.
+thread per connection, at most ``max_connections`` of them) or :class:`SerialAgentServer` (one
+serial port). A ``goto`` runs in its own thread so the connection keeps reading: ``stop``,
+``pose`` and ``ping`` are answered while the rover drives.
+
+Only a request that carries the agent's token is carried out (compared in constant time); one
+without it is answered ``unauthorized`` and its TCP connection closed. A connection with no
+authorized request for ``idle_timeout_s`` (and no goto of its own under way) is closed, so a
+silent client cannot hold one of the few places.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hmac
 import socket
 import socketserver
 import threading
@@ -38,6 +44,11 @@ __all__ = ["Agent", "AgentServer", "BackendOptions", "MotionBackend", "SerialAge
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_GOTO_TIMEOUT_S = 120.0
+DEFAULT_MAX_CONNECTIONS = 8
+"""Clients served at once: the engine needs one per rover; more are refused at once."""
+DEFAULT_IDLE_TIMEOUT_S = 60.0
+"""A connection without an authorized request for this long is closed (the engine's client
+opens it again on its next request)."""
 HALT_LIMIT_S = 5.0
 """How long a backend may take to halt after ``stop()`` before the agent reports ``internal``."""
 
@@ -52,30 +63,48 @@ class Connection(Protocol):
 
 
 class Agent:
-    """The protocol's logic for one rover, shared by all of its connections."""
+    """The protocol's logic for one rover, shared by all of its connections; ``token`` is the
+    shared secret every request must carry."""
 
-    def __init__(self, backend: MotionBackend, *,
+    def __init__(self, backend: MotionBackend, *, token: str,
                  goto_timeout_s: float = DEFAULT_GOTO_TIMEOUT_S):
+        if not token:
+            raise AgentConfigError("the agent needs a token (a shared secret): none given")
         self.backend = backend
         self.goto_timeout_s = goto_timeout_s
+        self._token = token.encode()
         self._lock = threading.Lock()
         self._move: _Move | None = None
 
-    def handle_line(self, line: bytes | None, conn: Connection) -> None:
-        """Answer one line (``None``: a line over the length limit)."""
+    def handle_line(self, line: bytes | None, conn: Connection) -> bool | None:
+        """Answer one line (``None``: a line over the length limit). True when it was an
+        authorized request, False when it lacked the token (the connection should end), None
+        for anything else (an empty or malformed line)."""
         try:
             request = parse_request(line)
         except CommandError as exc:
             conn.send(answer_error(exc.request_id, exc.code, str(exc)))
-            return
+            return None
         if request is None:  # an empty line
-            return
+            return None
+        given = (request.token or "").encode()
+        if not hmac.compare_digest(given, self._token):
+            why = "carries a wrong token" if request.token else "carries no token"
+            conn.send(answer_error(request.id, "unauthorized", f"{request.cmd} {why}; nothing "
+                                   "done (send the agent's token in each request)"))
+            return False
         try:
             self._dispatch(request, conn)
         except CommandError as exc:
             conn.send(answer_error(request.id, exc.code, str(exc), self._pose_or_none()))
         except Exception as exc:  # a backend bug must not cost the connection
             conn.send(answer_error(request.id, "internal", f"{type(exc).__name__}: {exc}"))
+        return True
+
+    def driving_for(self, conn: Connection) -> bool:
+        """Whether a goto that ``conn`` asked for is under way."""
+        move = self._current()
+        return move is not None and move.conn is conn
 
     def disconnected(self, conn: Connection) -> None:
         """The client went away: a goto it asked for is stopped (a rover is never left driving
@@ -223,13 +252,17 @@ class _Move:
         return answer_error(rid, "blocked", f"{where}: the rover stopped short (obstacle)", pose)
 
 
-def serve_lines(agent: Agent, conn: Connection, read: Callable[[], bytes | None]) -> None:
-    """Feed ``agent`` the lines read from a stream until ``read`` returns None (end)."""
+def serve_lines(agent: Agent, conn: Connection, read: Callable[[], bytes | None], *,
+                on_request: Callable[[bool | None], bool] | None = None) -> None:
+    """Feed ``agent`` the lines read from a stream until ``read`` returns None (end), or
+    ``on_request`` (given what :meth:`Agent.handle_line` said) returns False."""
     splitter = LineSplitter()
     try:
         while (chunk := read()) is not None:
             for line in splitter.feed(chunk):
-                agent.handle_line(line, conn)
+                outcome = agent.handle_line(line, conn)
+                if on_request is not None and not on_request(outcome):
+                    return
     finally:
         agent.disconnected(conn)
 
@@ -250,33 +283,65 @@ class _Handler(socketserver.BaseRequestHandler):
     def handle(self) -> None:
         owner: AgentServer = self.server.owner  # type: ignore[attr-defined]
         sock: socket.socket = self.request
-        if not owner._track(sock):
-            return
         host, port = self.client_address[:2]
         conn = _StreamConnection(f"{host}:{port}", sock.sendall)
+        agent, idle_s = owner.agent, owner.idle_timeout_s
+        deadline = time.monotonic() + idle_s
 
         def read() -> bytes | None:
-            try:
-                return sock.recv(4096) or None
-            except OSError:
-                return None
+            nonlocal deadline
+            while True:
+                sock.settimeout(max(0.01, deadline - time.monotonic()))
+                try:
+                    return sock.recv(4096) or None
+                except TimeoutError:
+                    if not agent.driving_for(conn):  # idle: the place goes to another client
+                        return None
+                    deadline = time.monotonic() + idle_s  # its goto will answer: not idle
+                except OSError:
+                    return None
+
+        def on_request(outcome: bool | None) -> bool:
+            nonlocal deadline
+            if outcome:
+                deadline = time.monotonic() + idle_s
+            return outcome is not False
 
         try:
-            serve_lines(owner.agent, conn, read)
+            serve_lines(agent, conn, read, on_request=on_request)
         finally:
             owner._untrack(sock)
 
 
 class _TcpServer(socketserver.ThreadingTCPServer):
     allow_reuse_address = True
+    request_queue_size = 64  # a burst of clients waits to be refused, not for SYN retries
+
+    def process_request(self, request, client_address) -> None:
+        """A thread for the connection while there is a place; else refused at once."""
+        owner: AgentServer = self.owner  # type: ignore[attr-defined]
+        refusal = owner._track(request)
+        if refusal is None:
+            super().process_request(request, client_address)
+            return
+        with contextlib.suppress(OSError):
+            request.setblocking(False)
+            request.send(encode(answer_error(None, "too_many_clients", refusal)))
+        self.shutdown_request(request)
 
 
 class AgentServer:
     """Serves ``backend`` on ``host:port`` (port 0 picks a free one) until :meth:`close`."""
 
     def __init__(self, backend: MotionBackend, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-                 *, goto_timeout_s: float = DEFAULT_GOTO_TIMEOUT_S):
-        self.agent = Agent(backend, goto_timeout_s=goto_timeout_s)
+                 *, token: str, goto_timeout_s: float = DEFAULT_GOTO_TIMEOUT_S,
+                 max_connections: int = DEFAULT_MAX_CONNECTIONS,
+                 idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S):
+        if max_connections < 1 or idle_timeout_s <= 0:
+            raise AgentConfigError(f"max_connections {max_connections} and idle timeout "
+                                   f"{idle_timeout_s:g} s: use at least 1 and more than 0 s")
+        self.agent = Agent(backend, token=token, goto_timeout_s=goto_timeout_s)
+        self.max_connections, self.idle_timeout_s = max_connections, float(idle_timeout_s)
         try:
             self._server = _TcpServer((host, port), _Handler)
         except OSError as exc:
@@ -324,12 +389,16 @@ class AgentServer:
         if self._thread is not None:
             self._thread.join()
 
-    def _track(self, sock: socket.socket) -> bool:
+    def _track(self, sock: socket.socket) -> str | None:
+        """Take a place for ``sock``; None when taken, else why not."""
         with self._lock:
             if self._closing:
-                return False
+                return "the agent is shutting down"
+            if len(self._socks) >= self.max_connections:
+                return (f"the agent serves at most {self.max_connections} connections at once "
+                        "and all are taken; close one (or raise --max-connections)")
             self._socks.add(sock)
-            return True
+            return None
 
     def _untrack(self, sock: socket.socket) -> None:
         with self._lock:
@@ -345,14 +414,15 @@ class AgentServer:
 class SerialAgentServer:
     """Serves ``backend`` on one serial port (8N1, :data:`SERIAL_BAUDRATE`) until closed."""
 
-    def __init__(self, backend: MotionBackend, port: str, *, baudrate: int = SERIAL_BAUDRATE,
+    def __init__(self, backend: MotionBackend, port: str, *, token: str,
+                 baudrate: int = SERIAL_BAUDRATE,
                  goto_timeout_s: float = DEFAULT_GOTO_TIMEOUT_S):
         try:
             import serial
         except ImportError:
             raise AgentConfigError("serving on a serial port needs pyserial: pip install "
                                    "'aerosafe-daq[hw]'") from None
-        self.agent = Agent(backend, goto_timeout_s=goto_timeout_s)
+        self.agent = Agent(backend, token=token, goto_timeout_s=goto_timeout_s)
         try:
             self._port = serial.serial_for_url(port, baudrate=baudrate, timeout=0.05)
         except (serial.SerialException, ValueError) as exc:
@@ -393,14 +463,18 @@ class SerialAgentServer:
         self.close()
 
 
-def open_server(listen: str, backend: MotionBackend, *,
-                goto_timeout_s: float = DEFAULT_GOTO_TIMEOUT_S) -> AgentServer | SerialAgentServer:
+def open_server(listen: str, backend: MotionBackend, *, token: str,
+                goto_timeout_s: float = DEFAULT_GOTO_TIMEOUT_S,
+                max_connections: int = DEFAULT_MAX_CONNECTIONS,
+                idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S
+                ) -> AgentServer | SerialAgentServer:
     """``host:port`` -> a TCP server, ``serial:PORT`` -> a serial one (not yet serving)."""
     if listen.startswith("serial:"):
-        return SerialAgentServer(backend, listen.removeprefix("serial:"),
+        return SerialAgentServer(backend, listen.removeprefix("serial:"), token=token,
                                  goto_timeout_s=goto_timeout_s)
     host, port = split_host_port(listen)
-    return AgentServer(backend, host, port, goto_timeout_s=goto_timeout_s)
+    return AgentServer(backend, host, port, token=token, goto_timeout_s=goto_timeout_s,
+                       max_connections=max_connections, idle_timeout_s=idle_timeout_s)
 
 
 def split_host_port(address: str) -> tuple[str, int]:

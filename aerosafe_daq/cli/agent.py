@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 from pathlib import Path
@@ -29,8 +30,17 @@ def agent(
     role: str = typer.Option("", help="cougher or purifier: start at that agent's home cell."),
     goto_timeout: str = typer.Option("2 min", help="Longest goto when a request gives no "
                                      "timeout_s: a duration ('120 s')."),
+    token_file: Path | None = typer.Option(None, help="File of the token every request must "
+                                           "carry (written, mode 600, when missing; copy it to "
+                                           "the engine's host). Default: the file "
+                                           "AEROSAFE_AGENT_TOKEN_FILE names, else "
+                                           "~/.config/aerosafe/agent-token."),
+    max_connections: int = typer.Option(8, help="Clients served at once; more are refused."),
+    idle_timeout: str = typer.Option("60 s", help="Close a connection after this long without "
+                                     "an authorized request (a goto under way is not idle)."),
 ) -> None:
-    """Serve goto/pose/stop/ping for one rover until Ctrl-C (or SIGTERM); the rover stops then."""
+    """Serve goto/pose/stop/ping for one rover until Ctrl-C (or SIGTERM); the rover stops then.
+    Only requests carrying the agent's token are carried out."""
     with reporting():
         from ..agent.server import BackendOptions, open_backend, open_server
         from ..protocol import load_testbed
@@ -43,11 +53,18 @@ def agent(
         if not 0 < goto_timeout_s <= 3600:
             raise ArgumentError(f"--goto-timeout {goto_timeout_s:g} s: use more than 0 and at "
                                 "most 3600 s")
+        idle_timeout_s = parse_duration(idle_timeout, "--idle-timeout")
+        if not 0 < idle_timeout_s <= 86400 or max_connections < 1:
+            raise ArgumentError("--idle-timeout must be more than 0 s (at most a day) and "
+                                "--max-connections at least 1")
+        token = _token(token_file)
         motion = open_backend(backend, BackendOptions(
             testbed=bed, layout=layout, speed_m_per_s=speed, start_cell=cell,
             start_heading=heading))
         try:
-            server = open_server(listen, motion, goto_timeout_s=goto_timeout_s)
+            server = open_server(listen, motion, token=token, goto_timeout_s=goto_timeout_s,
+                                 max_connections=max_connections,
+                                 idle_timeout_s=idle_timeout_s)
             where = server.address
             where = f"{where[0]}:{where[1]}" if isinstance(where, tuple) else where
             print(f"aerosafe agent: {backend} backend serving on {where}"
@@ -56,6 +73,19 @@ def agent(
         finally:
             motion.close()
         print("aerosafe agent: stopped", flush=True)
+
+
+def _token(token_file: Path | None) -> str:
+    """The agent's token: from --token-file, else AEROSAFE_AGENT_TOKEN_FILE's file, else the
+    default file; a missing file gets a new token (its path is printed, never the token)."""
+    from ..agent import DEFAULT_TOKEN_FILE, TOKEN_FILE_ENV, agent_token
+
+    path = Path(token_file or os.environ.get(TOKEN_FILE_ENV) or DEFAULT_TOKEN_FILE).expanduser()
+    token, new = agent_token(path)
+    if new:
+        print(f"aerosafe agent: wrote a new token to {path}; copy that file to the engine's host "
+              f"(mode 600) and point {TOKEN_FILE_ENV} at it", flush=True)
+    return token
 
 
 def _serve_until_interrupted(server) -> None:

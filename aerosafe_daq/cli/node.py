@@ -40,14 +40,18 @@ def node(
     keyfile: str = typer.Option("", help="TLS: the key of --certfile."),
     tls_insecure: bool = typer.Option(False, help="TLS: accept a certificate for another host "
                                       "name (test rigs only)."),
+    key_file: str = typer.Option("", help="File of the lab's node key (mode 600), the same as "
+                                 "the engine's; default: the file AEROSAFE_NODE_KEY_FILE "
+                                 "names (or the key in AEROSAFE_NODE_KEY)."),
 ) -> None:
     """Open this host's devices and serve them through the broker until Ctrl-C or SIGTERM;
-    relays off then, and whenever the broker is gone for --grace."""
+    relays off then, and whenever the broker is gone for --grace. Only commands sealed with
+    the lab's node key run."""
     with reporting():
         from ..devices.registry import context_for, open_device, profile_roles
         from ..protocol import load_profile, load_testbed
         from ..remote.node import NodeServer
-        from ..remote.wire import BrokerConfig
+        from ..remote.wire import KEY_HINT, BrokerConfig
 
         grace_s = parse_duration(grace, "--grace")
         if not 0 < grace_s <= 600:
@@ -60,13 +64,16 @@ def node(
             raise ArgumentError(f"{profile}: {', '.join(remote)} {verb} itself on a node; a "
                                 "node serves its own devices")
         tls = {"ca_certs": ca_certs, "certfile": certfile, "keyfile": keyfile,
-               "tls_insecure": tls_insecure}
+               "tls_insecure": tls_insecure, "key_file": key_file}
         if prof.broker is not None:
             config = BrokerConfig.from_settings(prof.broker, url=broker, **tls)
         elif broker:
             config = BrokerConfig.from_url(broker, **{k: v or None for k, v in tls.items()})
         else:
             raise ArgumentError("give --broker mqtt://HOST:PORT (or a broker: in the profile)")
+        if config.key is None:
+            raise ArgumentError(f"no node key, so no engine could command this node: "
+                                f"{KEY_HINT}, or give --key-file")
         roles = profile_roles(prof, [s.id for s in bed.sensors] if bed else None)
         if any(role == "sensors.*" for role, _ in roles):
             raise ArgumentError(f"{profile}: sensors \"*\" needs --testbed to say which "

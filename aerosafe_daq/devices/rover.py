@@ -4,7 +4,9 @@ The wire protocol is ``docs/agent-protocol.md``; framing and message vocabulary 
 :mod:`aerosafe_daq.agent`, shared with the agent itself. One background thread reads the
 agent's answers and hands each to the request with the same id, so ``stop()`` from one thread
 preempts a ``goto()`` blocked in another. Timeouts are real time (the network is), whatever
-clock the engine runs on.
+clock the engine runs on. Every request carries the agent's token, read from the file
+``AEROSAFE_AGENT_TOKEN_FILE`` names (or ``AEROSAFE_AGENT_TOKEN``) in the device context's
+environment.
 """
 
 from __future__ import annotations
@@ -12,12 +14,21 @@ from __future__ import annotations
 import contextlib
 import itertools
 import json
+import os
 import socket
 import threading
 import time
 from typing import Any
 
-from ..agent import SERIAL_BAUDRATE, LineSplitter, encode, pose_from_wire
+from ..agent import (
+    SERIAL_BAUDRATE,
+    TOKEN_FILE_ENV,
+    AgentConfigError,
+    LineSplitter,
+    encode,
+    load_token,
+    pose_from_wire,
+)
 from .base import (
     DeviceBase,
     DeviceError,
@@ -40,6 +51,10 @@ _HINTS = {
     "bad_request": "this toolkit and the agent disagree on the protocol: run the same version",
     "unknown_cmd": "this toolkit and the agent disagree on the protocol: run the same version",
     "internal": "see the agent's log on the rover",
+    "unauthorized": f"point {TOKEN_FILE_ENV} at a copy of the agent's token file (aerosafe "
+                    "agent says where it is on the rover)",
+    "too_many_clients": "another program holds the agent's connections; close it or raise the "
+                        "agent's --max-connections",
 }
 
 
@@ -118,6 +133,14 @@ class AgentRover(DeviceBase):
         self.timeout_s = float(settings.timeout)
         self.speed_m_per_s = float(settings.speed)
         self.clock = getattr(context, "clock", None)
+        environ = getattr(context, "environ", None)
+        self._environ = os.environ if environ is None else environ
+        self._token: str | None = None
+        self._token_file: str | None = getattr(settings, "token_file", None)
+        """A profile entry that names its token file (a later schema) wins over the
+        environment."""
+        self._refused: str = ""
+        """The agent's last word before it closed a connection of ours (id null)."""
         self._ids = itertools.count(1)
         self._cond = threading.Condition()
         self._answers: dict[int, dict[str, Any] | None] = {}
@@ -128,6 +151,14 @@ class AgentRover(DeviceBase):
 
     # ---- Device ---------------------------------------------------------------------------
     def connect(self) -> None:
+        try:
+            self._token = load_token(self._environ, self._token_file)
+        except AgentConfigError as exc:
+            raise DeviceNotConnectedError(str(exc), role=self.role) from None
+        if self._token is None:
+            raise DeviceNotConnectedError(
+                f"rover agent at {self.address}: no token to send it; {_HINTS['unauthorized']}",
+                role=self.role)
         with self._link_lock:
             self._open()
         self.connected = True
@@ -200,7 +231,8 @@ class AgentRover(DeviceBase):
         code = str(error.get("code", "internal"))
         message = str(error.get("message", "no message"))
         hint = _HINTS.get(code, "see the agent's log on the rover")
-        kind = DeviceTimeoutError if code == "timeout" else DeviceError
+        kind = {"timeout": DeviceTimeoutError, "unauthorized": DeviceNotConnectedError}.get(
+            code, DeviceError)
         exc = kind(f"{cmd}: the rover agent at {self.address} answered {code}: {message}; "
                    f"{hint}", role=self.role)
         exc.code, exc.meaning = code, message  # the protocol's codes are words, not numbers
@@ -231,7 +263,7 @@ class AgentRover(DeviceBase):
         try:
             try:
                 with self._link_lock:
-                    link.write(encode({"id": rid, "cmd": cmd, **args}))
+                    link.write(encode({"id": rid, "cmd": cmd, **args, "token": self._token}))
             except OSError as exc:
                 link.alive = False
                 raise _LinkLost(f"sending {cmd} failed: {exc}") from None
@@ -259,6 +291,7 @@ class AgentRover(DeviceBase):
                 self._reader.join()
             self._link.close()
             self._link = self._reader = None
+        self._refused = ""
         try:
             if self.address.startswith("serial:"):
                 link: _TcpLink | _SerialLink = _SerialLink(self.address.removeprefix("serial:"))
@@ -292,6 +325,8 @@ class AgentRover(DeviceBase):
         if not isinstance(answer, dict):
             return
         rid = answer.get("id")
+        if rid is None and isinstance(answer.get("error"), dict):
+            self._refused = str(answer["error"].get("message", ""))[:200]
         with self._cond:
             if isinstance(rid, int) and rid in self._answers:  # late answers are dropped
                 self._answers[rid] = answer
@@ -314,6 +349,9 @@ class AgentRover(DeviceBase):
         check = ("the cable and that `aerosafe agent --listen serial:...` runs on the rover"
                  if self.address.startswith("serial:")
                  else "that `aerosafe agent` runs on the rover and listens there")
+        if self._refused:  # it answered, then hung up: say what it said
+            reason, check = f"{reason}; it said: {self._refused}", "that no other client " \
+                "holds its connections"
         return DeviceNotConnectedError(f"rover agent at {self.address} is not reachable "
                                        f"({reason}); check {check}", role=self.role)
 

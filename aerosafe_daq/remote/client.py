@@ -10,6 +10,9 @@ session's clock); the node's own stamp and the offset ride along (:class:`Remote
 A node that goes offline (its will, or its goodbye) makes its devices' :meth:`health` say so,
 and the engine pauses naming it; commands to it fail at once. A reading sequence with a gap
 (the broker restarted, a reconnect) makes the link ask the node for the missing readings.
+
+Commands go out sealed with the lab's node key, naming the node's boot and a sequence number
+(``remote.wire``); what nodes say is believed only with a valid MAC under the same key.
 """
 
 from __future__ import annotations
@@ -118,12 +121,20 @@ class NodeLink:
         self._offs_told: set[tuple[str, str, Any]] = set()
         self.garbage = 0
         """Messages that were not JSON objects (counted, dropped)."""
+        self.unauthenticated = 0
+        """Messages on a node's topics without a valid MAC under the node key (dropped)."""
+        if config.key is None:
+            raise DeviceError(f"broker {config.url}: no node key to talk to nodes with: "
+                              f"{wire.KEY_HINT}")
+        self.key: bytes = config.key
         self.closed = False
         self._users = 0
         self._lock = threading.Lock()
         self._streams: dict[tuple[str, str], _Stream] = {}
         self._pending: dict[str, _Pending] = {}
         self._ids = itertools.count(1)
+        self._send_lock = threading.Lock()
+        """Sequence numbers go out in the order they are taken."""
         self._was_connected = False
         self._status_topic = wire.engine_topic(self.engine_id)
         self.client = wire.new_client(config, f"aerosafe-{self.engine_id}",
@@ -198,6 +209,13 @@ class NodeLink:
             self.garbage += 1
             return
         name, rest = split
+        if not wire.verified(self.key, message.topic, body):
+            self.unauthenticated += 1
+            if self.unauthenticated == 1:
+                log.warning("node link: a message on %s without a valid MAC (a node with "
+                            "another key, or a client that is not a node); dropped",
+                            message.topic)
+            return
         try:
             if rest == ["status"]:
                 self._status(name, body)
@@ -367,15 +385,19 @@ class NodeLink:
         problem = self.health(name)
         if problem and wait:
             raise DeviceNotConnectedError(f"{problem}: {op} not sent", role=role)
-        command_id = f"{next(self._ids)}"
         pending = _Pending()
-        if wait:
-            with self._lock:
-                self._pending[command_id] = pending
-        message = {"id": command_id, "from": self.engine_id, "role": role, "op": op,
-                   "args": args or {}}
-        pending.t0_ns = time.monotonic_ns()
-        self.client.publish(wire.node_topic(name, "cmd"), wire.encode(message), qos=wire.QOS)
+        topic = wire.node_topic(name, "cmd")
+        with self._send_lock:
+            seq = next(self._ids)
+            command_id = f"{seq}"
+            if wait:
+                with self._lock:
+                    self._pending[command_id] = pending
+            message = {"id": command_id, "from": self.engine_id, "role": role, "op": op,
+                       "args": args or {}, "boot": self.node(name).boot, "seq": seq}
+            payload = wire.seal(self.key, topic, message)
+            pending.t0_ns = time.monotonic_ns()
+            self.client.publish(topic, payload, qos=wire.QOS)
         if not wait:
             return None
         try:
@@ -458,6 +480,9 @@ class NodeDevice(DeviceBase):
                               "mqtt://HOST:PORT", role=role)
         self.config = broker if isinstance(broker, wire.BrokerConfig) else \
             wire.BrokerConfig.from_settings(broker, getattr(context, "environ", None))
+        if self.config.key is None:
+            raise DeviceError(f"node {self.node_name} takes only sealed commands, and there "
+                              f"is no node key: {wire.KEY_HINT}", role=role)
         self.link: NodeLink | None = None
         self._info: dict[str, Any] = {}
 

@@ -10,6 +10,10 @@ Safety does not depend on the network: when the broker has been gone for ``grace
 switches every relay off itself; when an engine that switched a relay on goes offline (its
 will), that relay goes off at once. Each relay's own watchdog (``max_on``) still holds.
 
+Only sealed commands run (``remote.wire``: the lab's node key, this boot, a sequence number
+not seen before); any other is dropped with one line in the log. Everything the node says is
+sealed with the same key.
+
 Readings are kept for ``replay_s``: an engine that sees a gap in a sensor's sequence numbers
 (a broker restart, a reconnect) asks for the missing ones again, so no reading taken while the
 broker was away is lost.
@@ -31,7 +35,7 @@ from typing import Any
 
 from ..clock import RealClock
 from ..datatypes import PmSample
-from ..devices.base import DeviceError
+from ..devices.base import DeviceError, DeviceNotConnectedError
 from ..devices.registry import kind_of
 from ..orchestrator.acquisition import Acquisition
 from . import wire
@@ -70,6 +74,10 @@ class NodeServer:
                  silent_limits: dict[str, float] | None = None,
                  log: Callable[[str], None] = print, replay_s: float = REPLAY_S):
         self.name = wire.check_name(name)
+        if config.key is None:
+            raise DeviceError(f"node {name}: no node key, so no engine could command it: "
+                              f"{wire.KEY_HINT}, or give --key-file")
+        self.key: bytes = config.key
         self.devices, self.config, self.grace_s = devices, config, float(grace_s)
         self.clock = clock or RealClock()
         self.log = log
@@ -86,6 +94,8 @@ class NodeServer:
             role: deque(maxlen=keep) for role, kind in self.kinds.items() if kind == "sensor"}
         self._lock = threading.Lock()
         self._lost_since: float | None = time.monotonic()
+        self._senders: dict[str, wire.SeqWindow] = {}
+        """Command sender -> the sequence numbers it used (replays are refused)."""
         self._relays_on: dict[str, str] = {}
         """Relay role -> the engine that switched it on."""
         self._safety_off: dict[str, dict[str, Any]] = {}
@@ -97,7 +107,7 @@ class NodeServer:
         self._status_topic = wire.node_topic(self.name, "status")
         self.client = wire.new_client(
             config, f"aerosafe-node-{self.name}-{self.boot}", will_topic=self._status_topic,
-            will=self._status("offline", reason="lost"))
+            will=self._sealed_will())
         self.client.on_connect = self._on_connect
         self.client.on_disconnect = self._on_disconnect
         self.client.on_message = self._on_message
@@ -133,9 +143,8 @@ class NodeServer:
         self._acq.stop()
         self._relays_off("the node is stopping")
         with contextlib.suppress(Exception):
-            info = self.client.publish(self._status_topic,
-                                       wire.encode(self._status("offline", reason="stopped")),
-                                       qos=wire.QOS, retain=True)
+            info = self._publish(self._status_topic, self._status("offline", reason="stopped"),
+                                 retain=True)
             if self.client.is_connected():
                 info.wait_for_publish(timeout=2.0)
         self.client.disconnect()
@@ -150,6 +159,16 @@ class NodeServer:
         self.close()
 
     # ---- the connection ----------------------------------------------------------------------
+    def _publish(self, topic: str, message: dict[str, Any], *, retain: bool = False,
+                 client: Any = None) -> Any:
+        """Publish ``message`` sealed with the node key (at QoS 1)."""
+        return (client or self.client).publish(topic, wire.seal(self.key, topic, message),
+                                               qos=wire.QOS, retain=retain)
+
+    def _sealed_will(self) -> dict[str, Any]:
+        will = self._status("offline", reason="lost")
+        return {**will, wire.MAC_FIELD: wire.mac_of(self.key, self._status_topic, will)}
+
     def _status(self, state: str, reason: str = "") -> dict[str, Any]:
         with self._lock:
             safety_off = {role: dict(off) for role, off in self._safety_off.items()}
@@ -170,8 +189,7 @@ class NodeServer:
     def _serve(self, client) -> None:
         client.subscribe([(wire.node_topic(self.name, "cmd"), wire.QOS),
                           (f"{wire.ROOT}/engine/+/status", wire.QOS)])
-        client.publish(self._status_topic, wire.encode(self._status("online")), qos=wire.QOS,
-                       retain=True)
+        self._publish(self._status_topic, self._status("online"), retain=True, client=client)
 
     def _namesake(self, wait_s: float = 0.5) -> str | None:
         """Another live node of this name on the broker ("host H, pid P"), or None. A retained
@@ -182,11 +200,14 @@ class NodeServer:
         me = f"node-{self.boot}"
 
         def status(client, userdata, message) -> None:
-            seen.update(wire.decode(message.payload) or {})
+            body = wire.decode(message.payload) or {}
+            if wire.verified(self.key, message.topic, body):
+                seen.update(body)
             got.set()
 
         def reply(client, userdata, message) -> None:
-            answered.set()
+            if wire.verified(self.key, message.topic, wire.decode(message.payload) or {}):
+                answered.set()
 
         reply_topic = wire.node_topic(self.name, "reply", me)
         self.client.message_callback_add(self._status_topic, status)
@@ -196,8 +217,9 @@ class NodeServer:
             got.wait(wait_s)  # a retained status comes at once, if there is one
             if seen.get("state") != "online" or seen.get("boot") == self.boot:
                 return None
-            self.client.publish(wire.node_topic(self.name, "cmd"), wire.encode(
-                {"id": "namesake", "from": me, "op": "clock"}), qos=wire.QOS)
+            self._publish(wire.node_topic(self.name, "cmd"), {
+                "id": "namesake", "from": me, "op": "clock", "boot": seen.get("boot"),
+                "seq": 1})
             if not answered.wait(2.0):
                 return None
             return f"host {seen.get('host', '?')}, pid {seen.get('pid', '?')}"
@@ -244,28 +266,28 @@ class NodeServer:
                 self._event("relay off", role, why, node_ns)
                 if self.client.is_connected():  # else the status says it at the reconnect
                     with contextlib.suppress(Exception):
-                        self.client.publish(self._status_topic,
-                                            wire.encode(self._status("online")),
-                                            qos=wire.QOS, retain=True)
+                        self._publish(self._status_topic, self._status("online"), retain=True)
 
     def _event(self, kind: str, role: str, message: str, node_ns: int | None = None) -> None:
         with contextlib.suppress(Exception):
-            self.client.publish(wire.node_topic(self.name, "event"), wire.encode(
-                {"kind": kind, "role": role, "message": message,
-                 "node_ns": self.clock.monotonic_ns() if node_ns is None else node_ns,
-                 "boot": self.boot}), qos=wire.QOS)
+            self._publish(wire.node_topic(self.name, "event"), {
+                "kind": kind, "role": role, "message": message,
+                "node_ns": self.clock.monotonic_ns() if node_ns is None else node_ns,
+                "boot": self.boot})
 
     # ---- readings ----------------------------------------------------------------------------
     def _publish_sample(self, sensor: str, sample: PmSample) -> None:
         role = f"sensors.{sensor}"
+        topic = wire.node_topic(self.name, "pm", role)
         with self._lock:
             self._seq[role] += 1
             seq = self._seq[role]
-            payload = wire.encode({"seq": seq, "boot": self.boot, "node_ns": sample.host_ns,
-                                   "status": sample.status, "values": sample.values()})
+            payload = wire.seal(self.key, topic, {
+                "seq": seq, "boot": self.boot, "node_ns": sample.host_ns,
+                "status": sample.status, "values": sample.values()})
             self._kept[role].append((seq, payload))
         if self.client.is_connected():  # else it is sent again on request (replay)
-            self.client.publish(wire.node_topic(self.name, "pm", role), payload, qos=wire.QOS)
+            self.client.publish(topic, payload, qos=wire.QOS)
 
     def _sensor_error(self, sensor: str, message: str | None) -> None:
         role = f"sensors.{sensor}"
@@ -298,21 +320,46 @@ class NodeServer:
             self.log(f"node {self.name}: a command that is not a JSON object with id and from "
                      f"({message.payload[:60]!r}); ignored")
             return
+        if not self._admitted(message.topic, body):
+            return
         reply = wire.node_topic(self.name, "reply", body["from"])
         op = body.get("op")
         if op == "clock":  # answered here, on the network thread: the probe measures the wire
-            client.publish(reply, wire.encode({"id": body["id"], "ok": True,
-                                               "result": {"node_ns": received_ns}}),
-                           qos=wire.QOS)
+            self._publish(reply, {"id": body["id"], "ok": True,
+                                  "result": {"node_ns": received_ns}}, client=client)
             return
         if op == "replay":
             args = body.get("args") or {}
             n = self._replay(str(args.get("role")), int(args.get("after", 0)),
                              int(args.get("before", 1 << 62)))
-            client.publish(reply, wire.encode({"id": body["id"], "ok": True, "result": n}),
-                           qos=wire.QOS)
+            self._publish(reply, {"id": body["id"], "ok": True, "result": n}, client=client)
             return
         self._pool.submit(self._run, body, reply, received_ns)
+
+    def _admitted(self, topic: str, body: dict[str, Any]) -> bool:
+        """Whether a command may run: sealed with our key, for this boot, not seen before.
+        Each refusal is one line of the log (never the key, nor the MAC); a command of another
+        boot is answered so, since its sender holds the key and waits."""
+        what = f"command {str(body['id'])[:20]!r} from {body['from'][:40]!r}"
+        if not wire.verified(self.key, topic, body):
+            why = "has no MAC" if wire.MAC_FIELD not in body else "has a wrong MAC"
+            self.log(f"node {self.name}: {what} {why} (not sealed with this lab's node key); "
+                     "ignored")
+            return False
+        seq = body.get("seq")
+        if body.get("boot") != self.boot or not isinstance(seq, int) or isinstance(seq, bool):
+            self.log(f"node {self.name}: {what} is for another run of this node (boot "
+                     f"{str(body.get('boot'))[:12]!r}, this is {self.boot}); ignored")
+            self._publish(wire.node_topic(self.name, "reply", body["from"]), {
+                "id": body["id"], "ok": False, "error": wire.error_payload(DeviceNotConnectedError(
+                    f"node {self.name} restarted (boot {self.boot}): the command was not run"))})
+            return False
+        with self._lock:
+            fresh = self._senders.setdefault(body["from"], wire.SeqWindow()).fresh(seq)
+        if not fresh:
+            self.log(f"node {self.name}: {what} repeats seq {seq} (a replay, or QoS 1 sending it "
+                     "twice); not run again")
+        return fresh
 
     def _run(self, body: dict[str, Any], reply: str, received_ns: int) -> None:
         answer: dict[str, Any] = {"id": body["id"], "received_ns": received_ns}
@@ -321,7 +368,7 @@ class NodeServer:
         except Exception as exc:  # every failure goes back to the engine, named
             answer |= {"ok": False, "error": wire.error_payload(exc)}
         answer["done_ns"] = self.clock.monotonic_ns()
-        self.client.publish(reply, wire.encode(answer), qos=wire.QOS)
+        self._publish(reply, answer)
 
     def _execute(self, body: dict[str, Any]) -> Any:
         role, op, args = body.get("role"), body.get("op"), body.get("args") or {}

@@ -10,6 +10,9 @@ the engine as a third (docs/multi-host.md).
 What the emulators received is compared with what the session says; every process reads the
 same CLOCK_MONOTONIC, so the board's arrival stamps map to the session epoch with
 ``session.json``'s anchor, and the nodes' clock offsets should come out near zero.
+
+The broker is set up as docs/multi-host.md sets a lab's (no anonymous clients, a user per host,
+per-host ACLs); each process logs in as its host and holds the lab's node key.
 """
 
 from __future__ import annotations
@@ -38,13 +41,20 @@ from tests.emulated_lab import (  # noqa: E402
     sample_spacing_s,
     write_protocol,
 )
-from tests.mqtt_broker import NodeProcess, write_yaml  # noqa: E402
+from tests.mqtt_broker import ENGINE_USER, NodeProcess, lab_broker, write_yaml  # noqa: E402
 
 SENSORS = ["pm-01", "pm-11", "pm-21"]
 GRACE_S = 2.0
 EDGE_LIMIT_MS = 50.0
 """Scheduled relay edge to the frame at the board, through the broker and the node: the target
 (benchmarks/bench_remote.py holds it), reported here; only a whole sample period late fails."""
+
+
+@pytest.fixture
+def broker(tmp_path: Path):
+    """A started lab broker: passwords and per-host ACLs (tests/mqtt_broker.py)."""
+    with lab_broker(tmp_path / "broker") as started:
+        yield started
 
 
 @pytest.fixture
@@ -72,8 +82,9 @@ def lab_hosts(tmp_path, broker):
         # the sensors' node runs as the node install would (no pandas, pyarrow, scipy, torch);
         # the cougher's serves a sim rover, which needs the twin (scipy): the full install
         nodes = {"pi-sensors": NodeProcess("pi-sensors", pi_sensors, broker.url, *args,
-                                           light=True),
-                 "pi-cougher": NodeProcess("pi-cougher", pi_cougher, broker.url, *args)}
+                                           light=True, env=broker.login("pi-sensors")),
+                 "pi-cougher": NodeProcess("pi-cougher", pi_cougher, broker.url, *args,
+                                           env=broker.login("pi-cougher"))}
         try:
             for node in nodes.values():
                 node.start()
@@ -83,12 +94,12 @@ def lab_hosts(tmp_path, broker):
                 node.stop()
 
 
-def _engine(protocol: Path, profile: Path, out: Path) -> subprocess.Popen:
+def _engine(protocol: Path, profile: Path, out: Path, env: dict[str, str]) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "aerosafe_daq", "run", str(protocol),
                              "--devices", str(profile), "--out", str(out)], cwd=REPO,
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env={**os.environ, **env, "PYTHONUNBUFFERED": "1"})
 
 
 def _finish(proc: subprocess.Popen, timeout_s: float = 120.0) -> str:
@@ -104,11 +115,11 @@ def _events(session: Session, source: str, kind: str | None = None):
 
 
 def test_a_run_through_two_nodes_samples_each_remote_sensor_at_1_hz_and_switches_on_time(
-        tmp_path, lab_hosts, timing):
+        tmp_path, lab_hosts, broker, timing):
     lab, nodes, engine = lab_hosts
     protocol = write_protocol(tmp_path / "two-nodes.yaml", trials=1, record="8 s")
     out = tmp_path / "session"
-    _finish(_engine(protocol, engine, out))
+    _finish(_engine(protocol, engine, out, {**lab.env, **broker.login(ENGINE_USER)}))
     session = Session(out)
     assert session.trials.status.tolist() == ["done"]
 
@@ -152,7 +163,7 @@ def test_a_killed_node_pauses_the_run_naming_it_and_its_restart_resumes_it(tmp_p
     lab, nodes, engine = lab_hosts
     protocol = write_protocol(tmp_path / "kill.yaml", trials=1, record="30 s", count=1)
     out = tmp_path / "session"
-    proc = _engine(protocol, engine, out)
+    proc = _engine(protocol, engine, out, {**lab.env, **broker.login(ENGINE_USER)})
     lines: list[str] = []
     started = threading.Event()
 
@@ -205,7 +216,8 @@ def test_node_relays_go_off_by_themselves_when_the_broker_disappears(tmp_path, l
 
     lab, nodes, engine = lab_hosts
     profile = load_profile(engine)
-    context = DeviceContext(broker=BrokerConfig.from_url(broker.url))
+    context = DeviceContext(broker=BrokerConfig.from_url(
+        broker.url, environ=broker.login(ENGINE_USER)))
     fog = open_device("cougher.fog", profile.entry("cougher.fog"), context)
     with fog:
         fog.set(True)

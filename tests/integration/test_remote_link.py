@@ -1,6 +1,8 @@
 """Remote devices end to end through a real Mosquitto broker on loopback: a NodeServer in this
 process serves small fake devices, and the engine opens them as a profile's ``driver: node``
-devices (``open_device``), so what runs is what a lab runs across two hosts."""
+devices (``open_device``), so what runs is what a lab runs across two hosts: the broker as
+docs/multi-host.md sets a lab's up (no anonymous clients, a user per host, per-host ACLs) and
+every command sealed with the lab's node key."""
 
 from __future__ import annotations
 
@@ -29,7 +31,7 @@ from aerosafe_daq.remote import wire
 from aerosafe_daq.remote.client import NodeLink, RemotePmSample
 from aerosafe_daq.remote.node import NodeServer
 from tests.conftest import PROTOCOLS
-from tests.mqtt_broker import Broker, mosquitto_path
+from tests.mqtt_broker import ENGINE_USER, NODE_KEY, Broker, lab_broker, mosquitto_path
 
 TESTBED = load_testbed(PROTOCOLS / "testbeds" / "chamber-3x3.yaml")
 NODE = "bench"
@@ -153,6 +155,26 @@ class OffsetClock:
 
 
 # ---- the rig ----------------------------------------------------------------------------------
+@pytest.fixture
+def broker(tmp_path: Path):
+    """A started lab broker (tests/mqtt_broker.py: passwords and per-host ACLs)."""
+    with lab_broker(tmp_path / "broker") as started:
+        yield started
+
+
+def login(broker: Broker, user: str) -> dict[str, str]:
+    """The environment of ``user`` on ``broker``: its password where it has users; the key."""
+    return broker.login(user) if broker.users else {wire.KEY_ENV: NODE_KEY}
+
+
+def raw_client(broker: Broker, client_id: str, user: str) -> mqtt.Client:
+    """A bare paho client logged in as ``user`` (not connected)."""
+    client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=client_id)
+    env = broker.login(user)
+    client.username_pw_set(env[wire.USERNAME_ENV], env[wire.PASSWORD_ENV])
+    return client
+
+
 ENTRY = "{{driver: node, node: {node}, device: {role}, timeout: {timeout}, online: {online}}}"
 
 
@@ -166,10 +188,12 @@ class Rig:
         self.links: list[NodeLink] = []
         self.logs: list[str] = []
         self._profiles = 0
+        self.engine_env: dict[str, str] = {}
 
     def serve(self, broker: Broker, devices: dict, *, name: str = NODE,
               environ: dict | None = None, **options) -> NodeServer:
-        config = wire.BrokerConfig.from_url(broker.url, environ=environ or {},
+        env = login(broker, name) if environ is None else environ
+        config = wire.BrokerConfig.from_url(broker.url, environ=env,
                                             ca_certs=str(broker.ca_path) if broker.tls else None)
         server = NodeServer(name, devices, config, log=self.logs.append,
                             **{"grace_s": 1.0, **options})
@@ -194,11 +218,13 @@ class Rig:
         self._profiles += 1
         path = self.folder / f"remote-{self._profiles}.yaml"
         path.write_text(text)
+        self.engine_env = login(broker, ENGINE_USER)
         return load_profile(path, TESTBED)
 
     def open(self, profile, role: str, environ: dict | None = None):
         """The engine's device of ``role``, connected (``driver: node``)."""
-        config = wire.BrokerConfig.from_settings(profile.broker, environ=environ or {})
+        env = self.engine_env if environ is None else environ
+        config = wire.BrokerConfig.from_settings(profile.broker, environ=env)
         context = DeviceContext(broker=config)
         device = open_device(role, profile.entry(role), context)
         assert device.describe().driver == "node"
@@ -208,7 +234,8 @@ class Rig:
 
     def link(self, broker: Broker) -> NodeLink:
         """A link of another engine (not the process's shared one)."""
-        link = NodeLink(wire.BrokerConfig.from_url(broker.url, environ={}))
+        link = NodeLink(wire.BrokerConfig.from_url(broker.url, environ=login(broker,
+                                                                             ENGINE_USER)))
         self.links.append(link)
         return link
 
@@ -478,7 +505,7 @@ def test_a_reading_delivered_twice_is_read_once(broker, rig):
     sensor = rig.open(rig.profile(broker, ["sensors.pm-11"]), "sensors.pm-11")
     topic = wire.node_topic(NODE, "pm", "sensors.pm-11")
     heard: list[bytes] = []
-    raw = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id="echo")
+    raw = raw_client(broker, "echo", ENGINE_USER)
     raw.on_message = lambda _c, _u, message: heard.append(message.payload)
     raw.connect(broker.host, broker.port)
     raw.subscribe(topic, qos=1)
@@ -498,7 +525,7 @@ def test_a_reading_delivered_twice_is_read_once(broker, rig):
 
 
 def test_a_node_refuses_devices_it_cannot_serve_and_bad_names():
-    config = wire.BrokerConfig.from_url("mqtt://127.0.0.1:1", environ={})
+    config = wire.BrokerConfig.from_url("mqtt://127.0.0.1:1", environ={wire.KEY_ENV: NODE_KEY})
     with pytest.raises(DeviceError, match="microphone cannot be served"):
         NodeServer(NODE, {"microphone": DeviceBase("microphone")}, config, log=print)
     with pytest.raises(DeviceError, match="node name 'lab/bench'"):
@@ -556,7 +583,7 @@ def test_a_second_node_of_the_same_name_is_refused_and_a_stale_status_is_not(bro
         rig.serve(broker, {"cougher.fog": FakeRelay("cougher.fog")})
     # a retained "online" of a node that died unseen (no will) does not hold the name
     rig.close()
-    stale = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id="stale")
+    stale = raw_client(broker, "stale", NODE)  # a node of that name, once
     stale.connect(broker.host, broker.port)
     stale.loop_start()
     stale.publish(wire.node_topic(NODE, "status"), wire.encode(
@@ -575,12 +602,14 @@ def test_devices_nodes_lists_what_the_broker_knows_with_round_trips(broker, rig,
     from aerosafe_daq.cli import app
 
     runner = CliRunner()
-    empty = runner.invoke(app, ["devices", "nodes", "--broker", broker.url, "--wait", "0.3 s"])
+    env = login(broker, ENGINE_USER)  # the engine's login and the node key
+    empty = runner.invoke(app, ["devices", "nodes", "--broker", broker.url, "--wait", "0.3 s"],
+                          env=env)
     assert empty.exit_code == 1 and "no node has said anything" in empty.output
     rig.serve(broker, {"cougher.fog": FakeRelay("cougher.fog")}, name="pi-relays")
     rig.serve(broker, {"cougher.rover": FakeRover()}, name="pi-rover").close()  # says offline
     result = runner.invoke(app, ["devices", "nodes", "--broker", broker.url, "--wait", "0.5 s",
-                                 "--json"])
+                                 "--json"], env=env)
     assert result.exit_code == 0, result.output
     rows = {r["node"]: r for r in json.loads(result.output)["nodes"]}
     assert rows["pi-relays"]["state"] == "online"
@@ -599,7 +628,7 @@ def test_garbage_is_ignored_by_the_node_and_counted_by_the_link(broker, rig):
     relay = rig.open(rig.profile(broker, ["cougher.fog"]), "cougher.fog")
     link = relay.link
     before = link.garbage
-    raw = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id="vandal")
+    raw = raw_client(broker, "vandal", NODE)  # a buggy program with the node's login
     raw.connect(broker.host, broker.port)
     raw.loop_start()
     try:
@@ -612,7 +641,9 @@ def test_garbage_is_ignored_by_the_node_and_counted_by_the_link(broker, rig):
     finally:
         raw.disconnect()
         raw.loop_stop()
-    wait_for(lambda: link.garbage - before >= 3, 3.0, "the garbage counted")
+    # two are not JSON objects; the third is, but unsealed
+    wait_for(lambda: link.garbage - before >= 2 and link.unauthenticated >= 1, 3.0,
+             "the garbage counted")
     relay.set(True)  # the node still serves
     assert fog.state
     relay.set(False)
@@ -624,19 +655,22 @@ def test_garbage_is_ignored_by_the_node_and_counted_by_the_link(broker, rig):
 def test_a_wrong_password_is_refused_naming_the_environment_variables(tmp_path, rig):
     with Broker(tmp_path / "auth", users={"engine": "right", "node": "noderight"}) as broker:
         rig.serve(broker, {"cougher.fog": FakeRelay("cougher.fog")},
-                  environ={wire.USERNAME_ENV: "node", wire.PASSWORD_ENV: "noderight"})
+                  environ={wire.USERNAME_ENV: "node", wire.PASSWORD_ENV: "noderight",
+                           wire.KEY_ENV: NODE_KEY})
         profile = rig.profile(broker, ["cougher.fog"])
         began = time.monotonic()
         with pytest.raises(DeviceNotConnectedError) as info:
             rig.open(profile, "cougher.fog",
-                     environ={wire.USERNAME_ENV: "engine", wire.PASSWORD_ENV: "wrong"})
+                     environ={wire.USERNAME_ENV: "engine", wire.PASSWORD_ENV: "wrong",
+                              wire.KEY_ENV: NODE_KEY})
         assert time.monotonic() - began < 5.0
         message = str(info.value)
         assert "Not authorized" in message
         assert wire.USERNAME_ENV in message and wire.PASSWORD_ENV in message
         assert "wrong" not in message
         relay = rig.open(profile, "cougher.fog",
-                         environ={wire.USERNAME_ENV: "engine", wire.PASSWORD_ENV: "right"})
+                         environ={wire.USERNAME_ENV: "engine", wire.PASSWORD_ENV: "right",
+                                  wire.KEY_ENV: NODE_KEY})
         relay.set(True)
         relay.set(False)
         rig.close()
@@ -647,7 +681,8 @@ def test_a_node_with_a_wrong_password_does_not_start(tmp_path, rig):
         began = time.monotonic()
         with pytest.raises(DeviceNotConnectedError, match="Not authorized"):
             rig.serve(broker, {"cougher.fog": FakeRelay("cougher.fog")},
-                      environ={wire.USERNAME_ENV: "node", wire.PASSWORD_ENV: "wrong"})
+                      environ={wire.USERNAME_ENV: "node", wire.PASSWORD_ENV: "wrong",
+                               wire.KEY_ENV: NODE_KEY})
         assert time.monotonic() - began < 5.0
         rig.servers.clear()
 

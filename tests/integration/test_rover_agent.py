@@ -2,7 +2,8 @@
 
 The agent runs in a thread on 127.0.0.1 (port 0) with the sim backend on the chamber's
 ``furnished`` layout, where a box stands on cell [1, 0] and a cabinet on [1, 2]; the rover
-starts at [0, 0]. Every test leaves no thread behind.
+starts at [0, 0]. Every agent takes only requests with its token (:data:`TOKEN`); every test
+leaves no thread behind.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
+from aerosafe_daq.agent import TOKEN_ENV
 from aerosafe_daq.agent.backends import SimBackend
 from aerosafe_daq.agent.server import AgentServer, SerialAgentServer
 from aerosafe_daq.cli.agent import register
@@ -42,6 +44,7 @@ LAYOUT = "furnished"
 FAST_M_PER_S = 10.0
 SLOW_M_PER_S = 2.0
 START = (0, 0)
+TOKEN = "70ce" * 16
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +67,7 @@ def no_threads_left():
 
 def start_agent(testbed, speed_m_per_s: float = FAST_M_PER_S, port: int = 0) -> AgentServer:
     backend = SimBackend(testbed, speed_m_per_s=speed_m_per_s, start_cell=START, layout=LAYOUT)
-    return AgentServer(backend, "127.0.0.1", port).start()
+    return AgentServer(backend, "127.0.0.1", port, token=TOKEN).start()
 
 
 def address_of(server: AgentServer) -> str:
@@ -72,9 +75,10 @@ def address_of(server: AgentServer) -> str:
     return f"{host}:{port}"
 
 
-def rover_at(address: str, timeout: str = "5 s") -> AgentRover:
+def rover_at(address: str, timeout: str = "5 s", token: str | None = TOKEN) -> AgentRover:
     settings = AgentRoverSettings(driver="rover-agent", address=address, timeout=timeout)
-    return open_device("purifier.rover", settings, DeviceContext())
+    environ = {TOKEN_ENV: token} if token else {}
+    return open_device("purifier.rover", settings, DeviceContext(environ=environ))
 
 
 @pytest.fixture
@@ -239,11 +243,93 @@ def test_malformed_lines_get_null_id_errors_and_the_connection_stays(agent):
             answer = ask(junk)
             assert answer["id"] is None and answer["ok"] is False, junk[:20]
             assert answer["error"]["code"] == "bad_request"
-        assert ask(b'{"id": 9, "cmd": "ping"}')["ok"] is True
-        assert ask(b'{"id": 10, "cmd": "jump"}')["error"]["code"] == "unknown_cmd"
-        bad_cell = ask(b'{"id": 11, "cmd": "goto", "cell": [1], "heading": "N"}')
+        token = f', "token": "{TOKEN}"}}'.encode()
+        assert ask(b'{"id": 9, "cmd": "ping"' + token)["ok"] is True
+        assert ask(b'{"id": 10, "cmd": "jump"' + token)["error"]["code"] == "unknown_cmd"
+        bad_cell = ask(b'{"id": 11, "cmd": "goto", "cell": [1], "heading": "N"' + token)
         assert (bad_cell["id"], bad_cell["error"]["code"]) == (11, "bad_request")
-        assert ask(b'{"id": 12, "cmd": "pose"}')["pose"]["cell"] == list(START)
+        assert ask(b'{"id": 12, "cmd": "pose"' + token)["pose"]["cell"] == list(START)
+
+
+# ---- the token, the connection cap, idle connections -----------------------------------------
+def read_answers(sock: socket.socket, timeout_s: float = 3.0) -> tuple[list[dict], bool]:
+    """The answers on ``sock`` until the agent closes it or ``timeout_s`` pass; and whether
+    it closed it."""
+    sock.settimeout(timeout_s)
+    data = b""
+    try:
+        while chunk := sock.recv(4096):
+            data += chunk
+    except TimeoutError:
+        return [json.loads(line) for line in data.splitlines()], False
+    return [json.loads(line) for line in data.splitlines()], True
+
+
+def test_a_wrong_or_missing_token_is_refused_and_nothing_moves(agent):
+    address = address_of(agent)
+    with pytest.raises(DeviceNotConnectedError) as wrong:
+        rover_at(address, token="f" * 64).connect()
+    message = str(wrong.value)
+    assert "unauthorized" in message and "wrong token" in message
+    assert TOKEN_ENV + "_FILE" in message and "f" * 64 not in message
+    with pytest.raises(DeviceNotConnectedError, match="no token to send it"):
+        rover_at(address, token=None).connect()
+    for token in ("", f', "token": "{"0" * 64}"'):
+        with socket.create_connection(agent.address, timeout=2) as sock:
+            sock.sendall(b'{"id": 1, "cmd": "goto", "cell": [2, 2], "heading": "N"'
+                         + token.encode() + b'}\n{"id": 2, "cmd": "stop"}\n')
+            answers, closed = read_answers(sock)
+        assert closed, "the agent kept a connection that sent no valid token"
+        assert [(a["id"], a["error"]["code"]) for a in answers] == [(1, "unauthorized")]
+    with rover_at(address) as rover:
+        assert rover.pose() == Pose(START, "N", moving=False, x_m=0.5, y_m=0.5)
+
+
+def test_connections_over_the_cap_are_refused_without_a_thread_each(testbed):
+    tried = 60  # the review opened 300 and got 303 threads; cap + 52 show it, faster
+    backend = SimBackend(testbed, start_cell=START, layout=LAYOUT)
+    with AgentServer(backend, "127.0.0.1", 0, token=TOKEN) as server:
+        server.start()
+        cap = server.max_connections
+        before = threading.active_count()
+        socks = [socket.create_connection(server.address, timeout=3) for _ in range(tried)]
+        try:
+            outcomes = [read_answers(sock, 0.05 if i < cap else 3.0)
+                        for i, sock in enumerate(socks)]
+            threads = threading.active_count() - before
+            refused = [a for a, closed in outcomes if closed]
+            assert len(refused) == tried - cap and threads <= cap, (len(refused), threads)
+            assert all(a[0]["error"]["code"] == "too_many_clients" for a in refused)
+            assert f"at most {cap} connections" in refused[0][0]["error"]["message"]
+            with pytest.raises(DeviceNotConnectedError, match="too_many|at most"):
+                rover_at(address_of(server)).connect()
+        finally:
+            for sock in socks:
+                sock.close()
+        deadline = time.monotonic() + 3.0  # their places come free
+        while threading.active_count() > before and time.monotonic() < deadline:
+            time.sleep(0.01)
+        with rover_at(address_of(server)) as rover:
+            assert rover.ping() < 0.5
+
+
+def test_an_idle_connection_is_closed_but_not_during_its_own_goto(testbed):
+    backend = SimBackend(testbed, speed_m_per_s=5.0, start_cell=START, layout=LAYOUT)
+    with AgentServer(backend, "127.0.0.1", 0, token=TOKEN, idle_timeout_s=0.3) as server:
+        server.start()
+        began = time.monotonic()
+        with socket.create_connection(server.address, timeout=2) as silent:
+            _, closed = read_answers(silent, 3.0)
+        assert closed and 0.25 <= time.monotonic() - began < 2.0
+        with socket.create_connection(server.address, timeout=2) as driving:
+            driving.sendall(b'{"id": 1, "cmd": "goto", "cell": [2, 0], "heading": "S", '
+                            b'"token": "' + TOKEN.encode() + b'"}\n')  # 0.8 s of driving
+            answers, closed = read_answers(driving, 3.0)
+        assert [(a["id"], a["ok"]) for a in answers] == [(1, True)], answers  # not cut short
+        assert answers[0]["pose"]["cell"] == [2, 0] and closed  # then idle: closed
+        with rover_at(address_of(server)) as rover:
+            time.sleep(0.5)  # idle: the agent hangs up; the next request opens it again
+            assert rover.pose().cell == (2, 0)
 
 
 # ---- losing the agent ------------------------------------------------------------------------
@@ -290,8 +376,9 @@ def test_agent_serves_a_serial_port(testbed):
     master, slave = os.openpty()
     backend = SimBackend(testbed, start_cell=START, layout=LAYOUT)
     try:
-        with SerialAgentServer(backend, os.ttyname(slave)).start():
-            os.write(master, b'garbage\n{"id": 1, "cmd": "ping"}\n')
+        with SerialAgentServer(backend, os.ttyname(slave), token=TOKEN).start():
+            os.write(master, b'garbage\n{"id": 1, "cmd": "ping", "token": "'
+                     + TOKEN.encode() + b'"}\n')
             answers = [json.loads(line) for line in read_lines(master, 2)]
         assert answers[0]["id"] is None and answers[0]["error"]["code"] == "bad_request"
         assert answers[1]["id"] == 1 and answers[1]["ok"] is True
@@ -301,10 +388,12 @@ def test_agent_serves_a_serial_port(testbed):
 
 
 # ---- the command -----------------------------------------------------------------------------
-def test_aerosafe_agent_command_serves_until_terminated():
+def test_aerosafe_agent_command_serves_until_terminated(tmp_path):
     from aerosafe_daq.cli import app
 
-    args = ["agent", "--listen", "127.0.0.1:0", "--backend", "sim", "--testbed", str(TESTBED_FILE)]
+    token_file = tmp_path / "config" / "agent-token"
+    args = ["agent", "--listen", "127.0.0.1:0", "--backend", "sim", "--testbed", str(TESTBED_FILE),
+            "--token-file", str(token_file)]
     wired = any((c.name or c.callback.__name__) == "agent" for c in app.registered_commands)
     command = ([sys.executable, "-m", "aerosafe_daq", *args] if wired
                else [sys.executable, "-c", FRESH_APP, *args])  # until cli/app.py registers it
@@ -313,10 +402,15 @@ def test_aerosafe_agent_command_serves_until_terminated():
     try:
         ready, _, _ = select.select([process.stdout], [], [], 20)
         assert ready, "aerosafe agent printed nothing within 20 s"
-        banner = process.stdout.readline()
-        found = re.search(r"serving on 127\.0\.0\.1:(\d+)", banner)
-        assert found, banner
-        with rover_at(f"127.0.0.1:{found.group(1)}") as rover:
+        said = [process.stdout.readline(), process.stdout.readline()]  # printed together:
+        # a new token's file, then where it serves
+        assert f"wrote a new token to {token_file}" in said[0], said
+        token = token_file.read_text().strip()
+        assert len(token) == 64 and token not in "".join(said)  # the token is never printed
+        assert token_file.stat().st_mode & 0o777 == 0o600
+        found = re.search(r"serving on 127\.0\.0\.1:(\d+)", said[1])
+        assert found, said
+        with rover_at(f"127.0.0.1:{found.group(1)}", token=token) as rover:
             assert rover.ping() < 1.0
             assert rover.describe().detail["agent"]["detail"]["testbed"] == "chamber-3x3"
         process.terminate()

@@ -17,7 +17,10 @@ sensors:
   pm-22: {driver: sps30-i2c, bus: /dev/i2c-1, address: 0x69}
 
 cougher:
-  # The rover runs `aerosafe agent --listen 0.0.0.0:7300` on its Raspberry Pi.
+  # The rover runs `aerosafe agent --listen 0.0.0.0:7300` on its Raspberry Pi. The agent takes
+  # only requests carrying its token: copy its ~/.config/aerosafe/agent-token (mode 600) to
+  # this host and set AEROSAFE_AGENT_TOKEN_FILE to the copy (docs/agent-protocol.md), never
+  # here. One token file copied to both rovers serves both.
   rover: {driver: rover-agent, address: 192.168.1.21:7300, speed: 0.2 m/s, timeout: 90 s}
   # LCUS-2 USB relay board: channel 1 triggers the fog machine, channel 2 the compressor valve.
   fog: {driver: relay-lcus, port: /dev/serial/by-id/usb-1a86_USB_Serial-if00-port0, channel: 1}
