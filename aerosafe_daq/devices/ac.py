@@ -6,8 +6,10 @@
   (:mod:`aerosafe_daq.devices.relay`). A relay cannot pick a fan level, so a level other than
   ``None`` is left to the operator.
 
-The relay watchdog, meant for the fog machine, does not apply to the AC unless its profile
-entry gives ``max_on`` explicitly: an AC runs for whole trials.
+Like the cougher's relays, the AC's goes through the relay guard when the context asks for it
+(:func:`~aerosafe_daq.devices.registry.guarded`). The relay watchdog, meant for the fog
+machine, does not apply to the AC unless its profile entry gives ``max_on`` explicitly: an AC
+runs for whole trials.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from .base import DeviceBase, DeviceError, DeviceInfo, Operator
+from .registry import guarded
 from .relay import GpioRelay, LcusRelay
 
 if TYPE_CHECKING:
@@ -79,6 +82,10 @@ class RelayAc(DeviceBase):
         if relay_cls is None:
             raise DeviceError(f"no relay driver {settings.driver!r} for the AC (known: "
                               f"{', '.join(RELAY_DRIVERS)})", role=role)
+        if guarded(settings, context):
+            from .guard import GuardedRelay
+
+            relay_cls = GuardedRelay
         self.relay = relay_cls(role, settings, context,
                                watchdog="max_on" in settings.model_fields_set)
         self.fan: str | None = None

@@ -45,6 +45,9 @@ BUILTIN: dict[tuple[str, str], str] = {
     ("ac", "node"): "aerosafe_daq.remote.client:NodeAc",
 }
 
+GUARDED_DRIVERS = ("relay-lcus", "relay-gpio")
+"""The relay drivers the relay guard can run."""
+
 Factory = Callable[[str, Any, "DeviceContext"], Device]
 _REGISTERED: dict[tuple[str, str], Factory | str] = dict(BUILTIN)
 _PLUGINS_LOADED = False
@@ -63,6 +66,12 @@ class DeviceContext:
     broker: Any = None
     """The profile's MQTT broker for ``node`` devices: its ``BrokerSettings``, or a
     ``remote.wire.BrokerConfig``."""
+    guard: bool = False
+    """Open ``relay-lcus`` and ``relay-gpio`` relays (the AC's too) in the relay guard process
+    (:mod:`.guard`), which switches them off when this process dies, kill -9 included; an
+    entry's ``guard: false`` opens it here all the same. :func:`context_for` (the engine,
+    ``aerosafe node``, ``aerosafe devices check``) sets it; a context built by hand (tests,
+    scripts) opens relays in-process, where a gpiozero mock pin factory can see them."""
 
 
 def kind_of(role: str) -> str:
@@ -83,6 +92,13 @@ def drivers(kind: str | None = None) -> list[str]:
     return sorted({d for k, d in _REGISTERED if kind is None or k == kind})
 
 
+def guarded(settings: Any, context: DeviceContext) -> bool:
+    """Whether a relay entry is opened in the relay guard process: the context asks for it,
+    the driver is one the guard runs, and the entry does not say ``guard: false``."""
+    return (context.guard and settings.driver in GUARDED_DRIVERS
+            and getattr(settings, "guard", True))
+
+
 def open_device(role: str, settings: Any, context: DeviceContext) -> Device:
     """Build the device of ``role`` from its profile settings (not yet connected)."""
     _load_plugins()
@@ -91,6 +107,10 @@ def open_device(role: str, settings: Any, context: DeviceContext) -> Device:
     if factory is None:
         known = ", ".join(drivers(kind))
         raise DeviceError(f"no {kind} driver {settings.driver!r} (known: {known})", role=role)
+    if kind == "relay" and guarded(settings, context):
+        from .guard import GuardedRelay
+
+        return GuardedRelay(role, settings, context)
     if isinstance(factory, str):
         module, _, attr = factory.partition(":")
         try:
@@ -145,12 +165,13 @@ def _twin_setting(entries: list, key: str) -> Any:
 
 
 def context_for(profile: Any, testbed: Any, seed: int = 0, *,
-                real_time: bool | None = None) -> DeviceContext:
+                real_time: bool | None = None, guard: bool = True) -> DeviceContext:
     """The context a profile's devices run in: virtual time when every device is simulated,
     real time as soon as one is real; the simulated testbed when any device is ``sim``.
 
     ``real_time`` overrides the choice: True runs an all-sim profile in real time (a rehearsal
     at the lab's pace); False is refused when a device is real (it cannot run faster).
+    ``guard``: real relays go through the relay guard process (``DeviceContext.guard``).
     """
     if real_time is False and not profile.all_simulated:
         real = [role for role, entry in profile_roles(profile) if entry.driver != "sim"]
@@ -168,6 +189,6 @@ def context_for(profile: Any, testbed: Any, seed: int = 0, *,
         world = World.for_testbed(testbed, clock=clock, seed=seed,
                                   calibration=_twin_setting(entries, "calibration"),
                                   variability=_twin_setting(entries, "variability"))
-    context = DeviceContext(clock=clock, world=world)
+    context = DeviceContext(clock=clock, world=world, guard=guard)
     context.broker = getattr(profile, "broker", None)
     return context

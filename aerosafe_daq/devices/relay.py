@@ -13,6 +13,10 @@ Safety rules both keep: off after ``connect()``, after ``close()`` and on every 
 a :class:`Watchdog` switches a relay off ``max_on`` seconds after it went on, whatever the
 caller does. :func:`all_off` switches off every relay this process opened (for the engine's
 SIGTERM handler); it also runs at interpreter exit.
+
+What no code in a process can do, the relay guard (:mod:`.guard`) does: the engine's relays are
+opened by these drivers in a child process that switches them off when the engine dies, kill -9
+included. The registry picks it (``DeviceContext.guard``, a profile's ``guard: false``).
 """
 
 from __future__ import annotations
@@ -379,8 +383,13 @@ class LcusRelay(_RelayBase):
             board.release()
 
     def _detail(self) -> dict[str, Any]:
-        return {"port": self.settings.port, "channel": self.settings.channel,
-                "baudrate": self.settings.baudrate}
+        return self.detail_of(self.settings)
+
+    @staticmethod
+    def detail_of(settings: Any) -> dict[str, Any]:
+        """What ``describe()`` tells of the hardware (the guard's relays tell the same)."""
+        return {"port": settings.port, "channel": settings.channel,
+                "baudrate": settings.baudrate}
 
 
 class GpioRelay(_RelayBase):
@@ -440,4 +449,9 @@ class GpioRelay(_RelayBase):
             device.close()
 
     def _detail(self) -> dict[str, Any]:
-        return {"pin": self.settings.pin, "active_high": self.settings.active_high}
+        return self.detail_of(self.settings)
+
+    @staticmethod
+    def detail_of(settings: Any) -> dict[str, Any]:
+        """What ``describe()`` tells of the hardware (the guard's relays tell the same)."""
+        return {"pin": settings.pin, "active_high": settings.active_high}

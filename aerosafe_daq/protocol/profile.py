@@ -114,14 +114,25 @@ class SimRelay(RelaySettings, TwinSettings):
     driver: Literal["sim"]
 
 
-class LcusRelay(RelaySettings):
+class HardwareRelay(RelaySettings):
+    """What the relay drivers on real hardware share."""
+
+    guard: bool = Field(True, exclude=True)
+    """Open the relay in the relay guard, a child process of the run that switches every relay
+    off when the run dies, kill -9 included (docs/running.md). ``false`` opens it in the run's
+    own process, as before the guard: relays on one LCUS board must then all say ``false``.
+    How the relay is driven, not what the experiment is: left out of the protocol hash (a
+    session resumes either way) and of ``session.json``."""
+
+
+class LcusRelay(HardwareRelay):
     driver: Literal["relay-lcus"]
     port: str
     channel: Annotated[int, Field(ge=1, le=8)] = 1
     baudrate: PositiveInt = 9600
 
 
-class GpioRelay(RelaySettings):
+class GpioRelay(HardwareRelay):
     driver: Literal["relay-gpio"]
     pin: int | str
     """BCM number (17) or a gpiozero pin name ("GPIO17", "BOARD11")."""
