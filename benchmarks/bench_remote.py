@@ -37,6 +37,7 @@ import contextlib
 import json
 import os
 import platform
+import secrets
 import sys
 import tempfile
 import time
@@ -86,6 +87,16 @@ def _broker_pid(broker: Broker) -> int | None:
     return process.pid if process is not None else None
 
 
+def _node_key(folder: Path) -> Path:
+    """A fresh lab node key in ``folder/node.key`` (mode 600), for the node and the engine."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "node.key"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as out:
+        out.write(secrets.token_hex(32) + "\n")
+    return path
+
+
 @contextlib.contextmanager
 def _opened(profile_path: Path, testbed_path: Path | None, real_time: bool | None = None):
     """Every device of a profile, opened as ``aerosafe run`` opens them."""
@@ -118,13 +129,15 @@ def round_trip(folder: Path, commands: int, *, nagle: bool = False) -> dict:
     node_profile = write_yaml(folder / "node-relays.yaml", {
         "name": "bench-relays",
         "cougher": {"fog": {"driver": "sim"}, "compressor": {"driver": "sim"}}})
+    key = _node_key(folder)
     with broker:
         engine_profile = write_yaml(folder / "engine-relays.yaml", {
-            "name": "bench-engine", "broker": broker.url,
+            "name": "bench-engine", "broker": {"url": broker.url, "key_file": key.name},
             "cougher": {role: {"driver": "node", "node": "bench-relays",
                                "device": f"cougher.{role}"}
                         for role in ("fog", "compressor")}})
-        with NodeProcess("bench-relays", node_profile, broker.url, "--testbed", str(TESTBED)), \
+        with NodeProcess("bench-relays", node_profile, broker.url, "--testbed", str(TESTBED),
+                         "--key-file", str(key)), \
                 _opened(engine_profile, None) as (_, devices), _engine_gil():
             fog = devices["cougher.fog"]
             for k in range(50):  # warm-up: connections, the node's worker threads
@@ -232,12 +245,14 @@ def sensors_remote(folder: Path, testbed: Path, window_s: float) -> dict:
     node_profile = write_yaml(folder / "node-sensors.yaml", {
         "name": "bench-sensors", "sensors": {"*": {"driver": "sim"}}})
     ids = [s.id for s in load_testbed(testbed).sensors]
+    key = _node_key(folder)
     with Broker(folder / "broker-sensors") as broker:
         engine_profile = write_yaml(folder / "engine-sensors.yaml", {
-            "name": "bench-engine", "broker": broker.url,
+            "name": "bench-engine", "broker": {"url": broker.url, "key_file": key.name},
             "sensors": {s: {"driver": "node", "node": "bench-sensors",
                             "device": f"sensors.{s}"} for s in ids}})
-        node = NodeProcess("bench-sensors", node_profile, broker.url, "--testbed", str(testbed))
+        node = NodeProcess("bench-sensors", node_profile, broker.url, "--testbed", str(testbed),
+                           "--key-file", str(key))
         with node, _opened(engine_profile, testbed) as (context, devices):
             sensors = {role.partition(".")[2]: d for role, d in devices.items()}
             result = acquire(sensors, context.clock, window_s,

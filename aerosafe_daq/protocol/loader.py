@@ -77,6 +77,10 @@ def load_profile(path: str | Path, testbed: Testbed | None = None,
         for entry in _entries(profile):
             if getattr(entry, "calibration", None):  # relative to the profile, as all paths
                 entry.calibration = str((Path(path).parent / entry.calibration).resolve())
+            for secret in ("key_file", "token_file"):  # ~ is the home folder; never read here
+                if getattr(entry, secret, None):
+                    setattr(entry, secret, str(
+                        (Path(path).parent / Path(getattr(entry, secret)).expanduser()).resolve()))
     _raise(problems)
     return profile
 

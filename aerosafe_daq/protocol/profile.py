@@ -4,11 +4,14 @@ Roles: ``sensors.<id>`` (``"*"`` stands for every testbed sensor not named), ``c
 ``cougher.fog``, ``cougher.compressor``, ``purifier.rover``, ``purifier.fan``, ``ac``,
 ``microphone``. Each entry is picked by its ``driver`` key; every driver has its own settings
 model, so a typo in a port name is caught here, before anything moves. Secrets never live in a
-profile: the VeSync credentials come from environment variables or a file it names.
+profile: the VeSync credentials, the broker's login, the node key and the rover agent's token
+come from environment variables or from files it names (their paths only).
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
 from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
@@ -152,6 +155,11 @@ class AgentRover(Model):
     speed: Speed = DEFAULT_ROVER_SPEED
     """Used for the duration estimate; the rover reports its own motion."""
     timeout: PositiveDuration = "60 s"
+    token_file: str | None = Field(None, exclude=True)
+    """The engine host's copy of the agent's token file (mode 600), relative to the profile or
+    ``~/...``; wins over ``AEROSAFE_AGENT_TOKEN_FILE``/``AEROSAFE_AGENT_TOKEN``. Where a
+    secret is, not what the experiment is: left out of the protocol hash and of
+    ``session.json``, as ``guard`` is."""
 
 
 class PurifierSettings(Model):
@@ -279,6 +287,10 @@ class BrokerSettings(Model):
     node_wait: PositiveDuration = "10 min"
     """How long a run paused by a node that went offline waits for it to come back (then it
     resumes by itself) before the operator is asked."""
+    key_file: str | None = Field(None, exclude=True)
+    """File of the lab's node key (mode 600), relative to the profile or ``~/...``; wins over
+    ``AEROSAFE_NODE_KEY_FILE``/``AEROSAFE_NODE_KEY``. Where a secret is, not what the
+    experiment is: left out of the protocol hash and of ``session.json``, as ``guard`` is."""
 
     @model_validator(mode="after")
     def _url(self) -> BrokerSettings:
@@ -352,11 +364,14 @@ class DeviceProfile(Model):
         return all(e.driver == "sim" for e in entries if e is not None)
 
 
-def check_profile(profile: DeviceProfile, source: Source, testbed: Testbed | None
-                  ) -> list[Problem]:
+def check_profile(profile: DeviceProfile, source: Source, testbed: Testbed | None,
+                  environ: Mapping[str, str] | None = None) -> list[Problem]:
     """Sensors the profile names must exist on the testbed; a ``driver: node`` entry must name
-    a device of its own kind, and the profile a broker."""
-    problems = _check_nodes(profile, source)
+    a device of its own kind, and the profile a broker; the node key and the rover agents'
+    token must be named by the profile or by ``environ`` (the process's environment when
+    None): the run reads them from there."""
+    env = os.environ if environ is None else environ
+    problems = _check_nodes(profile, source) + _check_secrets(profile, source, env)
     if testbed is None:
         return problems
     ids = {s.id for s in testbed.sensors}
@@ -403,4 +418,33 @@ def _check_nodes(profile: DeviceProfile, source: Source) -> list[Problem]:
                                            f"device {entry.device!r} is {what} (write the role "
                                            "as the node's profile names it, e.g. "
                                            "sensors.pm-11 or cougher.fog)"))
+    return problems
+
+
+def _check_secrets(profile: DeviceProfile, source: Source, environ: Mapping[str, str]
+                   ) -> list[Problem]:
+    """A profile with ``driver: node`` devices names its node key file (``broker: {key_file:
+    ...}``) unless ``environ`` gives the key; each ``rover-agent`` entry its token file
+    likewise. Only where the secret is found is checked: the file is read when the device
+    opens, and never shown."""
+    from ..agent import TOKEN_ENV, TOKEN_FILE_ENV
+    from ..remote.wire import KEY_ENV, KEY_FILE_ENV
+
+    problems = []
+    entries = _entries(profile)
+    broker = profile.broker
+    if (broker is not None and broker.key_file is None and not environ.get(KEY_FILE_ENV)
+            and not environ.get(KEY_ENV) and any(e.driver == "node" for _, _, e in entries)):
+        problems.append(source.problem(
+            ("broker",), "driver: node devices need the lab's node key: add key_file: "
+            "~/.config/aerosafe/node.key to broker: (a file of mode 600, the same on every "
+            f"host), or set {KEY_FILE_ENV} (docs/multi-host.md, The node key)", key=True))
+    if not environ.get(TOKEN_FILE_ENV) and not environ.get(TOKEN_ENV):
+        for path, role, entry in entries:
+            if entry.driver == "rover-agent" and entry.token_file is None:
+                problems.append(source.problem(
+                    path, f"{role}: the rover agent takes only requests with its token: add "
+                    "token_file: ~/.config/aerosafe/agent-token (this host's copy of the "
+                    f"agent's, mode 600), or set {TOKEN_FILE_ENV} (docs/agent-protocol.md)",
+                    key=True))
     return problems

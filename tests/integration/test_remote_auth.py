@@ -39,6 +39,13 @@ SETTLE_S = 0.5
 """How long a command that would run is given to run (a real one takes about 1 ms)."""
 
 
+@pytest.fixture(autouse=True)
+def node_key_in_the_environment(monkeypatch):
+    """The rig's profiles name no key_file: the key is in this process's environment, as in a
+    lab shell, so they load (each device and node still gets the environment it is given)."""
+    monkeypatch.setenv(wire.KEY_ENV, NODE_KEY)
+
+
 @pytest.fixture
 def broker(tmp_path):
     """A started lab broker (passwords, per-host ACLs)."""
@@ -260,3 +267,30 @@ def test_seal_covers_the_topic_and_every_field():
     for field, value in (("seq", 2), ("boot", "other"), ("args", {"on": False})):
         assert not wire.verified(key, CMD, {**body, field: value}), field
     assert not wire.verified(key, CMD, {k: v for k, v in body.items() if k != "mac"})
+
+
+def test_the_engine_reads_the_key_file_its_profile_names(broker, rig, tmp_path, monkeypatch):
+    from aerosafe_daq.protocol import load_profile
+
+    monkeypatch.delenv(wire.KEY_ENV)
+    key = tmp_path / "engine" / "secrets" / "node.key"
+    key.parent.mkdir(parents=True)
+    key.write_text(NODE_KEY + "\n")
+    key.chmod(0o600)
+    fog = FakeRelay("cougher.fog")
+    rig.serve(broker, {"cougher.fog": fog})
+    profile = tmp_path / "engine" / "engine.yaml"
+    ca = f", ca_certs: '{broker.ca_path}'" if broker.tls else ""
+    profile.write_text(f"name: engine\nbroker: {{url: '{broker.url}', key_file: "
+                       f"secrets/node.key{ca}}}\ncougher:\n  fog: {{driver: node, node: {NODE}, "
+                       "device: cougher.fog, online: 3 s}\n")
+    loaded = load_profile(profile)
+    no_key = {k: v for k, v in broker.login(ENGINE_USER).items() if k != wire.KEY_ENV}
+    config = wire.BrokerConfig.from_settings(loaded.broker, environ=no_key)
+    assert config.key == NODE_KEY.encode() and NODE_KEY not in repr(config)
+    relay = open_device("cougher.fog", loaded.entry("cougher.fog"), DeviceContext(broker=config))
+    rig.devices.append(relay)
+    relay.connect()
+    relay.set(True)
+    assert fog.state  # the answer came: the node ran it
+    relay.set(False)

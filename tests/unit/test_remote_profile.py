@@ -20,6 +20,13 @@ FOG = "  fog: {driver: node, node: bench, device: cougher.fog}"
 ENV = {"AEROSAFE_MQTT_USERNAME": "u", "AEROSAFE_MQTT_PASSWORD": "p"}
 
 
+@pytest.fixture(autouse=True)
+def node_key_in_the_environment(monkeypatch):
+    """The node key from the environment, as a lab may give it (test_profile_keys.py checks
+    a profile that names none, or its key_file)."""
+    monkeypatch.setenv("AEROSAFE_NODE_KEY", "6b65" * 16)
+
+
 def profile(lab, body: str, broker: str | None = "mqtt://127.0.0.1:1883"):
     """Write devices/remote.yaml: a name, ``broker: <broker>`` unless None, then ``body``."""
     head = "name: remote\n" + (f"broker: {broker}\n" if broker is not None else "")

@@ -19,15 +19,18 @@ sensors:
 cougher:
   # The rover runs `aerosafe agent --listen 0.0.0.0:7300` on its Raspberry Pi. The agent takes
   # only requests carrying its token: copy its ~/.config/aerosafe/agent-token (mode 600) to
-  # this host and set AEROSAFE_AGENT_TOKEN_FILE to the copy (docs/agent-protocol.md), never
-  # here. One token file copied to both rovers serves both.
-  rover: {driver: rover-agent, address: 192.168.1.21:7300, speed: 0.2 m/s, timeout: 90 s}
+  # the same path on this host (docs/agent-protocol.md). token_file names the copy (relative
+  # to this file, or ~/); the token itself never goes here. AEROSAFE_AGENT_TOKEN_FILE is read
+  # when an entry names none. One token file copied to both rovers serves both.
+  rover: {driver: rover-agent, address: 192.168.1.21:7300, speed: 0.2 m/s, timeout: 90 s,
+          token_file: ~/.config/aerosafe/agent-token}
   # LCUS-2 USB relay board: channel 1 triggers the fog machine, channel 2 the compressor valve.
   fog: {driver: relay-lcus, port: /dev/serial/by-id/usb-1a86_USB_Serial-if00-port0, channel: 1}
   compressor: {driver: relay-lcus, port: /dev/serial/by-id/usb-1a86_USB_Serial-if00-port0, channel: 2}
 
 purifier:
-  rover: {driver: rover-agent, address: 192.168.1.22:7300, speed: 0.2 m/s}
+  rover: {driver: rover-agent, address: 192.168.1.22:7300, speed: 0.2 m/s,
+          token_file: ~/.config/aerosafe/agent-token}
   # Levoit Core 200S over the VeSync cloud. Credentials come from the environment
   # (VESYNC_EMAIL, VESYNC_PASSWORD) or from credentials_file, never from this file.
   fan: {driver: vesync, model: core-200s, device_name: AeroSafe purifier}
