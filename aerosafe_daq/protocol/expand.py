@@ -261,8 +261,8 @@ class Expander:
         limit = self.protocol.limits.duration
         for what, seconds, loc in phases:
             if seconds > limit:
-                self._problem(loc, f"{what} {units.format_duration(seconds)} is longer than "
-                              f"limits.duration ({units.format_duration(limit)}); raise "
+                self._problem(loc, f"{what} {_exactly(seconds)} is longer than "
+                              f"limits.duration ({_exactly(limit)}); raise "
                               "limits.duration if it is meant to be", entry_loc)
 
     def _check_cell(self, cell: Any, loc: Loc | None, layout: str, what: str, entry_loc: Loc,
@@ -347,6 +347,14 @@ class Expander:
                           entry_loc)
             return None, own_loc
         return cough, own_loc or ("defaults", "cough")
+
+
+def _exactly(seconds: float) -> str:
+    """A duration as written when it is whole minutes (``2 h 00 min``), else in seconds, so a
+    value just past a limit does not print as the limit itself."""
+    if seconds < 60 or seconds % 60 == 0:
+        return units.format_duration(seconds)
+    return f"{seconds:g} s"
 
 
 def _expands(name: str, value: Any) -> bool:

@@ -240,6 +240,25 @@ _MESSAGES = {
 }
 
 
+_BOUNDS = {
+    "greater_than": "must be more than {gt}",
+    "greater_than_equal": "must be {ge} or more",
+    "less_than_equal": "must be {le} or less",
+    "too_short": "needs at least {min_length} item(s)",
+    "too_long": "may have at most {max_length} items",
+    "string_too_short": "must not be empty",
+    "string_too_long": "may be at most {max_length} characters",
+}
+_PATTERNS = {  # what each pattern a model uses asks for, in words
+    r"^[A-Za-z0-9][A-Za-z0-9._-]*$": "letters, digits, '.', '_' and '-', starting with a "
+                                     "letter or digit",
+    r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$": "up to 64 letters, digits, '.', '_' and '-', "
+                                          "starting with a letter or digit",
+    r"^https?://": "a URL starting http:// or https://",
+    r"^mqtts?://": "a URL starting mqtt:// or mqtts://",
+}
+
+
 def _problem(source: Source, error: dict, notes: dict) -> Problem:
     loc = tuple(error["loc"])
     path = source.data_path(loc)
@@ -266,6 +285,11 @@ def _problem(source: Source, error: dict, notes: dict) -> Problem:
         message = f"{snippet(error['input'])} is not {ctx.get('expected')}"
     elif kind in _MESSAGES:
         message = f"{_MESSAGES[kind]}, got {_show(error.get('input'))}"
+    elif kind in _BOUNDS:
+        message = f"{_BOUNDS[kind].format(**ctx)}, got {_show(error.get('input'))}"
+    elif kind == "string_pattern_mismatch":
+        wanted = _PATTERNS.get(str(ctx.get("pattern")), f"text matching {ctx.get('pattern')}")
+        message = f"expected {wanted}, got {_show(error.get('input'))}"
     else:
         message = error["msg"]
     return source.problem(path, f"{where}: {message}" if where else message)

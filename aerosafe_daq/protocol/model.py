@@ -152,6 +152,9 @@ def _read_order(value: Any) -> Any:
     if isinstance(value, str) and value.startswith("blocked"):
         _, _, name = value.partition(":")
         return {"blocked": name.strip()}
+    if not isinstance(value, dict) and value not in ("as-listed", "shuffled"):
+        raise ValueError(f"order is as-listed, shuffled or {{blocked: FACTOR}}, got "
+                         f"{value!r:.40}")
     return value
 
 
@@ -180,18 +183,21 @@ class PromptEntry(Model):
 
 
 def _entry_kind(value: Any) -> str | None:
+    """The union tag of a ``trials`` entry. Tags are not keys of the entry (``sweep entry``,
+    not ``sweep``): pydantic puts the tag in an error's location, and a tag spelt like a key
+    would be taken for it, so an error in ``order:`` would be placed at ``sweep:``."""
     for kind, model in (("sweep", SweepEntry), ("trial", TrialEntry), ("prompt", PromptEntry)):
         if isinstance(value, model):  # serializing a validated entry
-            return kind
+            return f"{kind} entry"
     if isinstance(value, dict):
         kinds = [k for k in ("sweep", "trial", "prompt") if k in value]
-        return kinds[0] if len(kinds) == 1 else None
+        return f"{kinds[0]} entry" if len(kinds) == 1 else None
     return None
 
 
 Entry = Annotated[
-    Annotated[SweepEntry, Tag("sweep")] | Annotated[TrialEntry, Tag("trial")]
-    | Annotated[PromptEntry, Tag("prompt")],
+    Annotated[SweepEntry, Tag("sweep entry")] | Annotated[TrialEntry, Tag("trial entry")]
+    | Annotated[PromptEntry, Tag("prompt entry")],
     Discriminator(
         _entry_kind,
         custom_error_type="entry_kind",
