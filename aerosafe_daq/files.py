@@ -15,6 +15,9 @@ from pathlib import Path
 
 from .errors import AerosafeError
 
+MAX_JSON_BYTES = 64 * 1024 * 1024
+"""session.json, model.json and the like: far past what the toolkit writes."""
+
 
 class FileProblem(AerosafeError, OSError):
     """A file that cannot be read as asked; the message says why, in our words."""
@@ -55,3 +58,43 @@ def _kind(mode: int) -> str:
         if test(mode):
             return name
     return "special file"
+
+
+def output_dir(path: str | Path) -> Path:
+    """``path`` made a folder to write into (with its parents), or a one-line FileProblem
+    naming it: a file in the way, a parent that is a file, a read-only or virtual file system.
+    Called before any work that would be lost if the folder then failed."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise FileProblem(f"{path}: a file is in the way (a folder is needed here)") from None
+    except NotADirectoryError:
+        raise FileProblem(f"{path}: a part of this path is a file, not a folder") from None
+    except OSError as exc:
+        raise FileProblem(f"{path}: cannot create this folder ({exc.strerror or exc})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise FileProblem(f"{path}: this folder is not writable")
+    probe = path / f".aerosafe-write-check-{os.getpid()}"
+    try:  # /proc and read-only mounts can pass the access check
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise FileProblem(f"{path}: cannot write here ({exc.strerror or exc})") from None
+    return path
+
+
+def read_json_object(path: str | Path, limit: int) -> dict:
+    """The JSON object in the regular file ``path`` (at most ``limit`` bytes)."""
+    import json
+
+    raw = read_bounded(path, limit)
+    try:
+        value = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise FileProblem(f"not UTF-8 text (byte {exc.start})") from None
+    except ValueError as exc:
+        raise FileProblem(f"not valid JSON ({str(exc)[:80]})") from None
+    if not isinstance(value, dict):
+        raise FileProblem(f"not a JSON object (a {type(value).__name__})")
+    return value

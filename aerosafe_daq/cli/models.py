@@ -53,6 +53,7 @@ def train(
     """Fit one model on every trial of the data and save it into a run folder."""
     with reporting():
         from ..models import evaluate, save_model
+        from ..models.base import prepare_run_dir
 
         names = evaluate.model_names([model])
         evaluate.check_extra(names)
@@ -60,6 +61,7 @@ def train(
             raise ArgumentError(f"--maml: model {model!r} has no meta-training; use it with "
                                 "lstm or the comp-* hybrids")
         evaluate.check_config(config)
+        prepare_run_dir(out)  # a folder that cannot take the model fails now, not after training
         trials = _load(data, size)
         start = time.perf_counter()
         with progress_bar(f"training {model}") as tick:

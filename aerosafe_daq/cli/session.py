@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
 
 from ..errors import AerosafeError
+from ..files import MAX_JSON_BYTES, read_json_object
 from .common import examples_epilog, reporting
 
 
@@ -54,7 +54,7 @@ def recover(session: Path = typer.Argument(..., help="The session folder.")) -> 
         from ..orchestrator import read_ledger
 
         try:
-            trials = json.loads((session / "session.json").read_text())["realised_order"]
+            trials = read_json_object(session / "session.json", MAX_JSON_BYTES)["realised_order"]
             left = read_ledger(ledger).unfinished(list(trials))
         except (OSError, ValueError, KeyError, TypeError, AerosafeError):
             left = []

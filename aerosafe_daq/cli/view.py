@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import signal
 import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -49,6 +50,8 @@ def view(
         path = save or session_dir / ("session.rrd" if trial is None
                                       else f"trial-{trial:04d}.rrd")
         summary = save_session(Session(session_dir), path, trial=trial)
+        for note in summary.notes:
+            print(f"warning: {note}", file=sys.stderr)
         print(f"wrote {path} ({summary.bytes / 1e6:.1f} MB, {summary.seconds:.1f} s)")
         if summary.bytes > BIG_BYTES and trial is None:
             print("a big recording: the viewer needs several times its size in memory; "

@@ -29,6 +29,7 @@ import numpy as np
 
 from ..errors import ModelError
 from ..extras import need
+from ..files import MAX_JSON_BYTES, FileProblem, output_dir, read_bounded
 from ..provenance import software
 
 if TYPE_CHECKING:
@@ -199,9 +200,7 @@ def save_model(est: Estimator, run_dir: str | Path) -> Path:
     from .data import FEATURE_VERSION
 
     est._check_fitted()
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    refuse_pickles(run_dir, "remove it or save into another folder", skip=MODEL_FILES)
+    run_dir = prepare_run_dir(run_dir)
     for name in (MODEL_NAME, *MODEL_FILES):
         (run_dir / name).unlink(missing_ok=True)
     meta = {"name": est.name, "params": _plain(est.get_params()), "grid": est.grid_.to_dict(),
@@ -295,15 +294,26 @@ def file_sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
+def prepare_run_dir(run_dir: str | Path) -> Path:
+    """``run_dir`` created and checked to take a model: writable, and holding no pickle. The
+    CLI calls it before training, so a bad ``--out`` fails before the work, not after."""
+    try:
+        run_dir = output_dir(run_dir)
+    except FileProblem as exc:
+        raise ModelError(str(exc)) from None
+    refuse_pickles(run_dir, "remove it or save into another folder", skip=MODEL_FILES)
+    return run_dir
+
+
 def read_meta(run_dir: Path, absent: str) -> dict[str, Any]:
     """``run_dir``'s model.json as a dict; ``absent`` says what a folder without one is."""
     path = Path(run_dir) / MODEL_NAME
+    if not path.exists():
+        raise ModelError(f"{run_dir}: no {MODEL_NAME}; {absent}")
     try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise ModelError(f"{run_dir}: no {MODEL_NAME}; {absent}") from None
-    except OSError as exc:
-        raise ModelError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+        raw = read_bounded(path, MAX_JSON_BYTES)
+    except FileProblem as exc:
+        raise ModelError(f"{path}: cannot be read ({exc})") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:

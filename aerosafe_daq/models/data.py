@@ -257,7 +257,7 @@ def load_trials(paths: str | Path | Iterable[str | Path | Session], *, size: str
     found = grid
     excess, deltas, conditions = [], [], []
     for done, session in enumerate(sessions):
-        spec = GridSpec.from_testbed(session.meta["testbed"], session.meta.get("device_profile"))
+        spec = GridSpec.from_testbed(session.testbed_meta, session.meta.get("device_profile"))
         if found is None:
             found = spec
         elif grid is not None:
@@ -375,7 +375,7 @@ def _trial_pm(session: Session, table: pd.DataFrame) -> pd.DataFrame:
 def _tensors(session: Session, table: pd.DataFrame, stats: pd.DataFrame, grid: GridSpec,
              size: str, t_s: np.ndarray, step_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Excess (N, C, T) and delta (N, C), ug/m3, of the trials of one session."""
-    cells = {s["id"]: grid.cell(*s["cell"]) for s in session.meta["testbed"]["sensors"]}
+    cells = {s["id"]: grid.cell(*s["cell"]) for s in session.testbed_meta["sensors"]}
     n, c, t = len(table), grid.n_cells, t_s.size
     slot = pd.Series(np.arange(n), index=table["trial"].to_numpy())
     stats = stats[stats["sensor"].isin(cells)]

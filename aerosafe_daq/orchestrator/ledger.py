@@ -21,10 +21,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import AerosafeError
+from ..errors import AerosafeError, printable, snippet
+from ..files import FileProblem, read_bounded
 
 LEDGER_NAME = "ledger.jsonl"
 FINISHED = ("done", "skipped")
+MAX_LEDGER_BYTES = 256 * 1024 * 1024  # a few hundred bytes a trial: far past limits.trials
 """Trial end statuses that resume does not run again."""
 
 
@@ -84,24 +86,30 @@ def read_ledger(path: str | Path) -> LedgerState:
     path = Path(path)
     state = LedgerState()
     try:
-        lines = path.read_text(encoding="utf-8").split("\n")
-    except OSError as exc:
-        raise LedgerError(f"{path}: cannot read the ledger ({exc.strerror})") from exc
-    for number, line in enumerate(lines, 1):
-        if not line.strip():
+        lines = read_bounded(path, MAX_LEDGER_BYTES).split(b"\n")
+    except FileProblem as exc:
+        raise LedgerError(f"{path}: cannot read the ledger ({exc})") from None
+    for number, raw in enumerate(lines, 1):
+        if not raw.strip():
             continue
         try:
-            entry = json.loads(line)
-        except ValueError:
+            entry = json.loads(raw.decode("utf-8"))
+        except ValueError:  # not UTF-8, or not JSON
             if number == len(lines):  # written up to the crash, without its newline
                 break
             raise LedgerError(f"{path}:{number}: not a ledger line (not JSON)") from None
+        if not isinstance(entry, dict):
+            raise LedgerError(f"{path}:{number}: not a ledger line (not a JSON object)")
         kind, trial = entry.get("kind"), entry.get("trial")
         if kind == "run":
             state.runs += 1
         elif kind == "trial_start" and isinstance(trial, int):
-            state.attempts[trial] = int(entry.get("attempt", state.attempts.get(trial, 0) + 1))
+            attempt = entry.get("attempt", state.attempts.get(trial, 0) + 1)
+            if isinstance(attempt, bool) or not isinstance(attempt, int):
+                raise LedgerError(f"{path}:{number}: not a ledger line (attempt "
+                                  f"{snippet(attempt)} is not a whole number)")
+            state.attempts[trial] = attempt
             state.status[trial] = "running"
         elif kind == "trial_end" and isinstance(trial, int):
-            state.status[trial] = str(entry.get("status", "done"))
+            state.status[trial] = printable(str(entry.get("status", "done")), 40)
     return state

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import getpass
-import json
 import signal
 import sys
 import threading
@@ -34,6 +33,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..errors import AerosafeError
+from ..files import MAX_JSON_BYTES, FileProblem, output_dir, read_json_object
 from .engine import EngineError, RunTerminated
 from .ledger import LEDGER_NAME, Ledger
 from .status import RunStatus
@@ -162,16 +162,18 @@ def resumed(session: Path) -> tuple[Plan, Path, str, dict[str, Any]]:
 
     meta_path = session / "session.json"
     try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as exc:
+        meta = read_json_object(meta_path, MAX_JSON_BYTES)
+    except OSError as exc:  # FileProblem among them
         raise RunError(f"{meta_path}: not a session to resume ({exc})") from None
-    if not isinstance(meta, dict):
-        raise RunError(f"{meta_path}: not a session to resume (not a JSON object)")
     if not (session / LEDGER_NAME).exists():
         raise RunError(f"{session}: this session has no ledger; it cannot be resumed")
     if not meta.get("protocol_file"):
         raise RunError(f"{session}: its session.json names no protocol file (a Plan built in "
                        "code, not loaded from a file); it cannot be reloaded to resume")
+    for key in ("protocol_file", "devices_file", "clock_mode", "protocol_hash"):
+        if meta.get(key) is not None and not isinstance(meta[key], str):
+            raise RunError(f"{meta_path}: {key} is a {type(meta[key]).__name__}, not text; "
+                           "not a session.json aerosafe wrote")
     plan = load_protocol(meta["protocol_file"], meta.get("devices_file"))
     if plan.protocol_hash != meta.get("protocol_hash"):
         raise RunError(f"{meta['protocol_file']}: the protocol, its testbed or its device "
@@ -229,6 +231,10 @@ def execute(plan: Plan, out: Path | None, clock_mode: str, given: dict, *, resum
     if resume:
         _continue_clock(clock, session)
     status.update(session=str(session))
+    try:  # before any device opens: a run must not start without a place to record
+        output_dir(session)
+    except FileProblem as exc:
+        raise RunError(f"--out {exc}") from None
     engine = None
     with _signals(lambda: engine, pause_on_interrupt), contextlib.ExitStack() as stack:
         try:

@@ -9,7 +9,6 @@ Models read trials from a Dataset, never the MCAP.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
@@ -22,6 +21,7 @@ from mcap.reader import make_reader
 from mcap.records import Schema
 
 from ..errors import AerosafeError
+from ..files import MAX_JSON_BYTES, FileProblem, read_json_object
 from .export import (
     EVENTS_NAME,
     EVENTS_TABLE,
@@ -80,12 +80,21 @@ class Session:
     def meta(self) -> dict[str, Any]:
         """session.json as a dict."""
         path = self.path / SESSION_NAME
+        if not path.exists():
+            raise SessionError(f"{path}: missing; run `aerosafe recover {self.path}`")
         try:
-            return json.loads(path.read_text())
-        except FileNotFoundError as exc:
-            raise SessionError(f"{path}: missing; run `aerosafe recover {self.path}`") from exc
-        except ValueError as exc:
-            raise SessionError(f"{path}: not valid JSON ({exc})") from exc
+            return read_json_object(path, MAX_JSON_BYTES)
+        except FileProblem as exc:
+            raise SessionError(f"{path}: {exc}") from None
+
+    @property
+    def testbed_meta(self) -> dict[str, Any]:
+        """The testbed session.json records (its sensors are what the tables name)."""
+        testbed = self.meta.get("testbed")
+        if not isinstance(testbed, dict) or not isinstance(testbed.get("sensors"), list):
+            raise SessionError(f"{self.path / SESSION_NAME}: records no testbed with its "
+                               "sensors, so the tables cannot be placed in the room")
+        return testbed
 
     def _table(self, name: str) -> pd.DataFrame:
         path = self.path / name

@@ -18,7 +18,7 @@ that gives back nothing at all (a header-only, damaged or foreign file) raises
 
 from __future__ import annotations
 
-import json
+import contextlib
 import os
 import shutil
 from collections.abc import Iterator
@@ -33,6 +33,7 @@ from mcap.writer import CompressionType, Writer
 
 from ..datatypes import PM_FIELDS
 from ..errors import AerosafeError
+from ..files import MAX_JSON_BYTES, read_json_object
 from .audio import AUDIO_DIR, AudioExportError, export_audio, trial_of
 from .export import (
     EVENTS_NAME,
@@ -387,24 +388,23 @@ def _profile(path: Path) -> str:
 
 def _session_json(folder: Path) -> dict[str, Any] | None:
     try:
-        meta = json.loads((folder / SESSION_NAME).read_text())
-    except (OSError, ValueError):
+        return read_json_object(folder / SESSION_NAME, MAX_JSON_BYTES)
+    except OSError:  # FileProblem among them
         return None
-    return meta if isinstance(meta, dict) else None
 
 
 def _session_id(folder: Path) -> str:
-    try:
-        return str(json.loads((folder / SESSION_NAME).read_text())["session"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return folder.name
+    meta = _session_json(folder)
+    return str(meta["session"]) if meta and "session" in meta else folder.name
 
 
 def _note_recovery(folder: Path, session: str, summary: RecoverySummary) -> None:
     meta_path = folder / SESSION_NAME
-    try:
-        meta: dict[str, Any] = json.loads(meta_path.read_text())
-    except (OSError, ValueError):
+    meta = _session_json(folder)
+    if meta is None:
+        if meta_path.exists():  # not ours to throw away: kept beside the new one
+            with contextlib.suppress(OSError):
+                os.replace(meta_path, meta_path.with_name(SESSION_NAME + ".unreadable"))
         meta = {"schema_version": 1, "session": session}
     meta["recovered"] = {
         "messages": summary.total, "per_topic": summary.messages, "tear": summary.tear,

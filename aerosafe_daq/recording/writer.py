@@ -26,7 +26,6 @@ decoded as :meth:`Session.messages <.reader.Session.messages>` would return it.
 
 from __future__ import annotations
 
-import json
 import os
 import queue
 import threading
@@ -40,6 +39,7 @@ from mcap.writer import CompressionType, Writer
 from ..clock import Clock, RealClock
 from ..datatypes import PM_FIELDS, AudioBlock, PmSample, Pose
 from ..errors import AerosafeError
+from ..files import MAX_JSON_BYTES, read_json_object
 from .audio import TrialAudio
 from .export import (
     MCAP_NAME,
@@ -184,8 +184,8 @@ class Recorder:
     def _resumed_meta(self, start_ns: int) -> dict[str, Any]:
         """session.json of a resumed session: its first run's, with this run appended."""
         try:
-            first = json.loads((self.dir / SESSION_NAME).read_text())
-        except (OSError, ValueError):
+            first = read_json_object(self.dir / SESSION_NAME, MAX_JSON_BYTES)
+        except OSError:  # FileProblem among them: missing, not JSON, not an object
             return self.meta
         runs = list(first.get("runs") or [{"start": first.get("start"),
                                            "clock": first.get("clock"),

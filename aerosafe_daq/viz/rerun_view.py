@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from dataclasses import field as dataclass_field
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +65,8 @@ class ViewSummary:
     bytes: int
     seconds: float
     rows: dict[str, int]
+    notes: list[str] = dataclass_field(default_factory=list)
+    """What could not be shown and why (a damaged recording.mcap)."""
 
 
 def save_session(session: Session, path: Path, *, trial: int | None = None) -> ViewSummary:
@@ -74,7 +77,8 @@ def save_session(session: Session, path: Path, *, trial: int | None = None) -> V
     testbed = tracks.session_testbed(session.meta)
     window = window_of(session, trial)
     pm, events = shown(session, window)
-    mics = audio_mics(session)
+    problem = recording_problem(session)
+    mics = audio_mics(session) if problem is None else []
     recording_id = session.id if trial is None else f"{session.id}-trial-{trial}"
     rec = rr.RecordingStream(scene.APP_ID, recording_id=recording_id)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -83,10 +87,12 @@ def save_session(session: Session, path: Path, *, trial: int | None = None) -> V
         testbed, [s.id for s in testbed.sensors], mics=mics,
         span_ns=(int(times.min()), int(times.max())),
         timeline=scene.TRIAL_TIMELINE if trial is not None else scene.TIMELINE))
-    rows = build(rec, session, testbed, window, pm, events, mics)
+    notes = [problem] if problem else []
+    rows = build(rec, session, testbed, window, pm, events, mics, recording=problem is None,
+                 notes=notes)
     rec.flush()
     rec.disconnect()
-    return ViewSummary(path, path.stat().st_size, time.perf_counter() - began, rows)
+    return ViewSummary(path, path.stat().st_size, time.perf_counter() - began, rows, notes)
 
 
 def window_of(session: Session, trial: int | None) -> Window:
@@ -120,6 +126,21 @@ def shown(session: Session, window: Window) -> tuple[pd.DataFrame, pd.DataFrame]
     return pm, events
 
 
+def recording_problem(session: Session) -> str | None:
+    """Why ``recording.mcap`` cannot be read for the poses and audio, or None when it can (or
+    there is none). The tables still show; the message says what to do."""
+    path = session.path / MCAP_NAME
+    if not path.is_file():
+        return None
+    try:
+        with open(path, "rb") as f:
+            make_reader(f).get_summary()
+    except Exception as exc:  # noqa: BLE001 - any damage: empty, torn, bit-flipped, not MCAP
+        return (f"{path}: cannot be read ({type(exc).__name__}), so the rovers' poses and the "
+                f"audio are left out; `aerosafe recover {session.path}` may salvage them")
+    return None
+
+
 def audio_mics(session: Session) -> list[str]:
     """The microphones of the recording, by their ``/audio/<mic>`` topics (none if no audio)."""
     path = session.path / MCAP_NAME
@@ -133,7 +154,8 @@ def audio_mics(session: Session) -> list[str]:
 
 
 def build(rec: Any, session: Session, testbed: Any, window: Window, pm: pd.DataFrame,
-          events: pd.DataFrame, mics: list[str]) -> dict[str, int]:
+          events: pd.DataFrame, mics: list[str], *, recording: bool = True,
+          notes: list[str] | None = None) -> dict[str, int]:
     """Log ``pm`` and ``events`` (as :func:`shown` gives them), the poses and audio levels
     inside ``window`` and the static room into ``rec``; the rows sent per entity."""
     sensor_ids = [s.id for s in testbed.sensors]
@@ -144,7 +166,8 @@ def build(rec: Any, session: Session, testbed: Any, window: Window, pm: pd.DataF
     start = window.start_ns if window.start_ns is not None else _first_ns(pm, events)
     _pm(sender, pm, sensor_ids, testbed, start)
     _events(sender, events, testbed)
-    _recorded(sender, session, testbed, window, mics, start)
+    _recorded(sender, session, testbed, window, mics, start, recording=recording,
+              notes=notes if notes is not None else [])
     return sender.rows
 
 
@@ -258,19 +281,25 @@ def _trial_scene(sender: _Sender, events: pd.DataFrame, times: np.ndarray,
 
 
 def _recorded(sender: _Sender, session: Session, testbed: Any, window: Window,
-              mics: list[str], start_ns: int) -> None:
+              mics: list[str], start_ns: int, *, recording: bool = True,
+              notes: list[str]) -> None:
     """Poses and audio, from the MCAP in one pass; agents start at their home cells."""
     topics = [f"/pose/{agent}" for agent in scene.AGENT_COLORS] + [f"/audio/{m}" for m in mics]
     poses: dict[str, list[tuple[int, Any]]] = {a: [] for a in scene.AGENT_COLORS}
     levels: dict[str, tuple[list[int], list[float]]] = {m: ([], []) for m in mics}
-    if (session.path / MCAP_NAME).is_file():
-        for message in session.messages(topics):
-            kind, _, name = message.topic[1:].partition("/")
-            if kind == "pose":
-                poses[name].append((message.log_time, message.data))
-            elif window.holds(message.log_time):
-                levels[name][0].append(message.log_time)
-                levels[name][1].append(tracks.audio_level_db(message.data["frames"]))
+    if recording and (session.path / MCAP_NAME).is_file():
+        try:
+            for message in session.messages(topics):
+                kind, _, name = message.topic[1:].partition("/")
+                if kind == "pose":
+                    poses[name].append((message.log_time, message.data))
+                elif window.holds(message.log_time):
+                    levels[name][0].append(message.log_time)
+                    levels[name][1].append(tracks.audio_level_db(message.data["frames"]))
+        except Exception as exc:  # noqa: BLE001 - a damaged chunk: show what came before it
+            notes.append(f"{session.path / MCAP_NAME}: damaged part way "
+                         f"({type(exc).__name__}); poses and audio are shown up to the damage;"
+                         f" `aerosafe recover {session.path}` may salvage more")
     for agent, history in poses.items():
         _poses(sender, testbed, agent, history, start_ns, window)
     for mic, (ts, db) in levels.items():

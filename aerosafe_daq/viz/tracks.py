@@ -202,14 +202,23 @@ def session_testbed(meta: dict[str, Any]) -> Testbed:
     session.json keeps the testbed with its quantities in SI floats (flows m3/s, leakage 1/s);
     the testbed model reads quantities with their unit, so the units go back on first.
     """
-    data = copy.deepcopy(meta["testbed"])
-    ac = data.get("ac") or {}
-    ac["fans"] = {k: _with_unit(v, "m3/s") for k, v in (ac.get("fans") or {}).items()}
-    if data.get("exhaust"):
-        data["exhaust"]["flow"] = _with_unit(data["exhaust"]["flow"], "m3/s")
-    if "leakage" in data:
-        data["leakage"] = _with_unit(data["leakage"], "/s")
-    return Testbed.model_validate(data)
+    from pydantic import ValidationError
+
+    from ..recording.reader import SessionError
+
+    try:
+        data = copy.deepcopy(meta["testbed"])
+        ac = data.get("ac") or {}
+        ac["fans"] = {k: _with_unit(v, "m3/s") for k, v in (ac.get("fans") or {}).items()}
+        if data.get("exhaust"):
+            data["exhaust"]["flow"] = _with_unit(data["exhaust"]["flow"], "m3/s")
+        if "leakage" in data:
+            data["leakage"] = _with_unit(data["leakage"], "/s")
+        return Testbed.model_validate(data)
+    except (KeyError, TypeError, AttributeError, ValueError, ValidationError) as exc:
+        what = "none" if isinstance(exc, KeyError) else f"{type(exc).__name__}"
+        raise SessionError(f"session.json: the testbed it records cannot be read ({what}), "
+                           "so the session cannot be drawn") from None
 
 
 def _with_unit(value: Any, unit: str) -> Any:
