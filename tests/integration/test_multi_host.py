@@ -41,7 +41,7 @@ from tests.emulated_lab import (  # noqa: E402
     sample_spacing_s,
     write_protocol,
 )
-from tests.mqtt_broker import ENGINE_USER, NodeProcess, lab_broker, write_yaml  # noqa: E402
+from tests.mqtt_broker import ENGINE_USER, NODE_KEY, NodeProcess, lab_broker, write_yaml  # noqa: E402
 
 SENSORS = ["pm-01", "pm-11", "pm-21"]
 GRACE_S = 2.0
@@ -209,12 +209,13 @@ def test_a_killed_node_pauses_the_run_naming_it_and_its_restart_resumes_it(tmp_p
 
 
 def test_node_relays_go_off_by_themselves_when_the_broker_disappears(tmp_path, lab_hosts,
-                                                                     broker):
+                                                                     broker, monkeypatch):
     from aerosafe_daq.devices.registry import DeviceContext, open_device
     from aerosafe_daq.protocol import load_profile
-    from aerosafe_daq.remote.wire import BrokerConfig
+    from aerosafe_daq.remote.wire import KEY_ENV, BrokerConfig
 
     lab, nodes, engine = lab_hosts
+    monkeypatch.setenv(KEY_ENV, NODE_KEY)  # the profile loads only with a key to hand
     profile = load_profile(engine)
     context = DeviceContext(broker=BrokerConfig.from_url(
         broker.url, environ=broker.login(ENGINE_USER)))

@@ -33,6 +33,14 @@ from aerosafe_daq.remote.node import NodeServer
 from tests.conftest import PROTOCOLS
 from tests.mqtt_broker import ENGINE_USER, NODE_KEY, Broker, lab_broker, mosquitto_path
 
+
+@pytest.fixture(autouse=True)
+def node_key_in_the_environment(monkeypatch):
+    """Profiles with node devices are refused at load without a node key; the devices here get
+    their environment passed explicitly, so this only lets the profiles load."""
+    monkeypatch.setenv(wire.KEY_ENV, NODE_KEY)
+
+
 TESTBED = load_testbed(PROTOCOLS / "testbeds" / "chamber-3x3.yaml")
 NODE = "bench"
 OFFSET_NS = 5_000_000_000
