@@ -1,0 +1,115 @@
+"""The exact words and place of each kind of validation problem, as docs/protocols.md shows them.
+
+A problem reads ``file:line:col: [dotted.path: ]message``: the path names where in the
+document the bad value sits (``trials[0].trial.cough.count``), the message says what was
+expected and quotes what was written. A value the field's own reader refuses (a unit, a
+compass point, a purifier without power) is said in that reader's words, with no pydantic
+prefix. Positions are 1-based; an unknown key is placed at the key, other problems at the value.
+"""
+
+from __future__ import annotations
+
+import textwrap
+
+from aerosafe_daq.protocol import load_protocol
+from tests.conftest import problems_of
+
+HEADER = """
+name: t
+testbed: testbeds/chamber-3x3.yaml
+devices: devices/sim.yaml
+"""
+
+
+def protocol(lab, body: str):
+    return lab.write("p.yaml", HEADER.lstrip("\n") + textwrap.dedent(body).strip("\n") + "\n")
+
+
+def shown(lab, body: str) -> list[tuple[int, int, str]]:
+    return [(p.line, p.col, p.message) for p in problems_of(load_protocol, protocol(lab, body))]
+
+
+def test_each_kind_of_problem_in_its_words_and_place(lab):
+    assert shown(lab, """
+    seed: abc
+    defaults:
+      baseline: -5 s
+      orientation: N
+    trials:
+      - trial: {cough_cell: [1, 1], cough: {count: 2.5}, settle: {until: bogus}}
+      - trial: {cough_cell: [1, 1], ac: {power: maybe}, purifier: {power: off, fan: 2}}
+      - sweep: {cough_cell: [[1, 1]], orientation: [N, Q]}
+        order: sideways
+    """) == [
+        (4, 7, "seed: expected a whole number, got 'abc'"),
+        (6, 13, "'-5 s' is negative; a duration here must be zero or more"),
+        (9, 48, "trials[0].trial.cough.count: expected a whole number, got 2.5"),
+        (9, 62, "trials[0].trial.settle: until 'bogus' is not one of 'baseline', 'none'"),
+        (10, 45, "power is 'on' or 'off', got 'maybe'"),
+        (10, 63, "purifier cell or fan given but power is off"),
+        (11, 52, "orientation 'Q' is not one of N, E, S, W"),
+        (12, 12, "order is as-listed, shuffled or {blocked: FACTOR}, got 'sideways'"),
+    ]
+
+
+def test_entry_level_keys_are_placed_at_their_own_line(lab):
+    assert shown(lab, """
+    trials:
+      - trial: {cough_cell: [1, 1], orientation: N}
+        repeats: 0
+      - prompt: ""
+      - sweep: {cough_cell: [[1, 1]], orientation: N}
+        sample: -1
+      - {trial: {}, sweep: {}}
+    """) == [
+        (6, 14, "trials[0].repeats: must be more than 0, got 0"),
+        (7, 13, "trials[1].prompt: must not be empty, got ''"),
+        (9, 13, "trials[2].sample: must be more than 0, got -1"),
+        (10, 5, "trials[3]: each entry of trials has exactly one of sweep:, trial: or prompt:"),
+    ]
+
+
+def test_the_header_fields_in_words(lab):
+    problems = problems_of(load_protocol, lab.write("p.yaml", textwrap.dedent("""\
+    name: "t t"
+    testbed: testbeds/chamber-3x3.yaml
+    devices: devices/sim.yaml
+    trials: []
+    """)))
+    assert [(p.line, p.col, p.message) for p in problems] == [
+        (1, 7, "name: expected letters, digits, '.', '_' and '-', starting with a letter or "
+               "digit, got 't t'"),
+        (4, 9, "trials: needs at least 1 item(s), got []"),
+    ]
+
+
+def test_an_unknown_key_is_placed_at_the_key_and_lists_what_is_allowed(lab):
+    assert shown(lab, """
+    defaults:
+      baselin: 2 min
+    trials:
+      - trial: {cough_cell: [1, 1], orientation: N, zzz: 1}
+    """) == [
+        (5, 3, "unknown key 'baselin' (did you mean 'baseline'?)"),
+        (7, 49, "unknown key 'zzz' (allowed here: cough_cell, orientation, ac, purifier, cough, "
+                "baseline, record, settle, layout)"),
+    ]
+
+
+def test_a_bad_default_drops_only_itself_when_the_trials_are_checked(lab):
+    """The header does not validate, yet the trials are still checked against the testbed,
+    with the defaults that were valid (orientation here): all problems come at once."""
+    assert shown(lab, """
+    seed: abc
+    description: [not, text]
+    defaults:
+      orientation: N
+      baseline: -5 s
+    trials:
+      - trial: {cough_cell: [7, 7]}
+    """) == [
+        (4, 7, "seed: expected a whole number, got 'abc'"),
+        (5, 14, "description: expected text, got ['not', 'text']"),
+        (8, 13, "'-5 s' is negative; a duration here must be zero or more"),
+        (10, 25, "cough cell: cell [7, 7] is outside the 3 x 3 grid (rows 0-2, cols 0-2)"),
+    ]
