@@ -26,6 +26,7 @@ decoded as :meth:`Session.messages <.reader.Session.messages>` would return it.
 
 from __future__ import annotations
 
+import logging
 import os
 import queue
 import threading
@@ -34,6 +35,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pyarrow.parquet as pq
 from mcap.writer import CompressionType, Writer
 
 from ..clock import Clock, RealClock
@@ -42,8 +44,11 @@ from ..errors import AerosafeError
 from ..files import MAX_JSON_BYTES, read_json_object
 from .audio import TrialAudio
 from .export import (
+    EVENTS_NAME,
     MCAP_NAME,
+    PM_NAME,
     SESSION_NAME,
+    TRIALS_NAME,
     finished_trial_rows,
     iso_utc,
     session_meta,
@@ -68,6 +73,8 @@ from .schema import (
     upgrade,
 )
 from .tables import SessionTables
+
+log = logging.getLogger(__name__)
 
 _STOP = object()
 
@@ -176,10 +183,31 @@ class Recorder:
         self._pm_ended = finished_trial_rows(rows.pm, rows.events)  # the rest run again
         self._order = [r[1] for r in rows.events if r[2] == "engine" and r[3] == "trial_start"]
         self._attempts = {k: v["attempts"] for k, v in trial_records(rows.events).items()}
+        self._keep_longer_tables(len(rows.pm))
         self._mcap.flush()
         self._file.flush()
         os.fsync(self._file.fileno())
         previous.unlink()
+
+    def _keep_longer_tables(self, carried_pm: int) -> None:
+        """Keep the folder's tables under ``previous/`` when they hold more PM rows than the
+        earlier recording gave back (a damaged recording whose tables ``recover`` kept): the
+        tables this run writes come from the recording, and would drop those rows."""
+        from .install import Previous
+
+        pm = self.dir / PM_NAME
+        try:
+            rows = pq.ParquetFile(pm).metadata.num_rows if pm.is_file() else 0
+        except Exception:  # noqa: BLE001 - an unreadable table: kept as well
+            rows = carried_pm + 1
+        if rows <= carried_pm:
+            return
+        previous = Previous(self.dir)
+        for name in (PM_NAME, EVENTS_NAME, TRIALS_NAME):
+            if (self.dir / name).is_file():
+                kept = previous.keep(self.dir / name, name)
+        log.warning("%s: the tables held %d PM rows, the recording %d; the tables are kept in "
+                    "%s", self.dir, rows, carried_pm, kept.parent)
 
     def _resumed_meta(self, start_ns: int) -> dict[str, Any]:
         """session.json of a resumed session: its first run's, with this run appended."""

@@ -255,3 +255,24 @@ def test_an_out_that_cannot_be_written_fails_before_anything_runs(finished, tmp_
                                   "--out", str(out)])
     assert trained.exit_code == 2 and "training" not in trained.output, trained.output
     assert f"error: {out}" in trained.output
+
+
+def test_a_resume_over_a_damaged_recording_keeps_the_longer_tables(finished, tmp_path):
+    """``recover`` keeps whole tables beside a damaged recording; the resumed run rebuilds its
+    tables from that recording, so the longer ones it would drop are kept under previous/."""
+    import pyarrow.parquet as pq
+
+    session = fresh_copy(finished, tmp_path, "resume")
+    ledger = session / "ledger.jsonl"
+    lines = ledger.read_text().splitlines()
+    last_end = max(i for i, line in enumerate(lines) if '"trial_end"' in line)
+    ledger.write_text("\n".join(lines[:last_end]) + "\n")  # the last trial did not end
+    rows = pq.ParquetFile(session / "pm.parquet").metadata.num_rows
+    mcap = session / "recording.mcap"
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    result = runner.invoke(app, ["run", "--resume", str(session)])
+    assert result.exit_code == 0, result.output
+    (kept,) = (session / "previous").glob("*/pm.parquet")
+    assert pq.ParquetFile(kept).metadata.num_rows == rows
+    assert {p.name for p in kept.parent.iterdir()} == {"pm.parquet", "events.parquet",
+                                                       "trials.parquet"}
