@@ -132,7 +132,14 @@ class NodeServer:
             raise DeviceError(f"node {self.name}: another node of that name is online on "
                               f"{self.config.url} ({other}); give this one another --name")
         self._serving = True
+        subscribed = threading.Event()
+        self.client.on_subscribe = lambda *_: subscribed.set()
         self._serve(self.client)
+        # served means a command sent now is heard: the broker has taken the subscription
+        if not subscribed.wait(timeout_s):
+            self.log(f"node {self.name}: the broker did not confirm the subscription to its "
+                     f"commands within {timeout_s:g} s")
+        self.client.on_subscribe = None
         self._acq.start()
         threading.Thread(target=self._watch, name=f"node-{self.name}-safety",
                          daemon=True).start()

@@ -227,7 +227,11 @@ def test_guard_killed_before_it_answers_leaves_the_relay_known_off(board, caplog
         threading.Timer(0.2, os.kill, (fog.guard_pid, signal.SIGKILL)).start()
         with pytest.raises(GuardError, match="killed by SIGKILL"):
             fog.set(True)
-        assert fog.off_after_loss and not board.is_on(1)
+        assert fog.off_after_loss
+        deadline = time.monotonic() + 2.0  # the emulator reads the OFF frame in its own thread
+        while board.is_on(1) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not board.is_on(1)
     assert "could not switch" not in caplog.text
 
 
