@@ -64,7 +64,9 @@ def main() -> None:
     """The ``aerosafe`` command. A light install (the core, or ``[node]`` on a Pi) lacks the
     workstation's libraries; a command that needs one says which extra brings it, in one line."""
     from ..extras import missing_extra
+    from .logs import setup
 
+    setup()
     try:
         app()
     except ImportError as exc:
