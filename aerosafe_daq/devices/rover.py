@@ -4,9 +4,9 @@ The wire protocol is ``docs/agent-protocol.md``; framing and message vocabulary 
 :mod:`aerosafe_daq.agent`, shared with the agent itself. One background thread reads the
 agent's answers and hands each to the request with the same id, so ``stop()`` from one thread
 preempts a ``goto()`` blocked in another. Timeouts are real time (the network is), whatever
-clock the engine runs on. Every request carries the agent's token, read from the file
-``AEROSAFE_AGENT_TOKEN_FILE`` names (or ``AEROSAFE_AGENT_TOKEN``) in the device context's
-environment.
+clock the engine runs on. Every request carries the agent's token, read from the entry's
+``token_file``, else from the file ``AEROSAFE_AGENT_TOKEN_FILE`` names (or
+``AEROSAFE_AGENT_TOKEN``) in the device context's environment.
 """
 
 from __future__ import annotations
