@@ -45,6 +45,7 @@ def test_a_layout_factor_decides_all_for_the_purifier_too(lab):
           purifier: [{cell: all}]
     """))
     assert sorted(t.purifier.cell for t in plan.trials) == [c for c in FURNISHED if c != (1, 1)]
+    assert not plan.skipped  # 'all' offers only the layout's free cells: nothing to skip
 
 
 def test_all_keeps_the_other_values_of_its_list(lab):
@@ -179,3 +180,28 @@ def test_a_phase_exactly_at_the_duration_limit_runs(lab):
     assert (problem.line, problem.message) == (line_of(path, "record"), (
         "record 7201 s is longer than limits.duration (2 h 00 min); raise "
         "limits.duration if it is meant to be"))
+
+
+def test_a_built_in_default_past_the_duration_limit_is_reported_at_the_trial(lab):
+    """The built-in record is 15 min; a limit below it is reported where the trial is, since
+    nothing in the file says record."""
+    path = protocol(lab, """
+    limits: {duration: 10 min}
+    trials:
+      - trial: {cough_cell: [1, 1], orientation: N, baseline: 1 min, settle: {until: none}}
+    """)
+    (problem,) = problems_of(load_protocol, path)
+    assert (problem.line, problem.message) == (line_of(path, "- trial"), (
+        "record 15 min is longer than limits.duration (10 min); raise limits.duration if it "
+        "is meant to be"))
+
+
+def test_a_duration_just_over_a_minute_is_shown_in_seconds(lab):
+    path = protocol(lab, """
+    limits: {duration: 1 min}
+    trials:
+      - trial: {cough_cell: [1, 1], orientation: N, baseline: 30 s, record: 60.5 s,
+                settle: {until: none}}
+    """)
+    (problem,) = problems_of(load_protocol, path)
+    assert problem.message.startswith("record 60.5 s is longer than limits.duration (1 min)")
