@@ -214,10 +214,15 @@ def _from_mapping(name: str, data: dict, where: str) -> Aerosol:
 def _read(path: Path) -> dict[str, Aerosol]:
     from ruamel.yaml import YAML, YAMLError
 
+    from ..files import read_bounded
+    from ..protocol.source import MAX_BYTES
+
     try:
-        data = YAML(typ="safe").load(path.read_text())
-    except OSError as exc:
-        raise AerosolError(f"{path}: cannot read ({exc.strerror})") from None
+        data = YAML(typ="safe").load(read_bounded(path, MAX_BYTES).decode("utf-8"))
+    except OSError as exc:  # FileProblem among them: not a regular file, too large
+        raise AerosolError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise AerosolError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except YAMLError as exc:
         raise AerosolError(f"{path}: not YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict) or not data:

@@ -235,11 +235,18 @@ def load_calibration(path: str | Path) -> TwinParameters:
     """The parameters of a calibration file (one-line errors naming the file)."""
     from ruamel.yaml import YAML, YAMLError
 
+    from ..files import read_bounded
+    from ..protocol.source import MAX_BYTES
+
     path = Path(path)
     try:
-        data = YAML(typ="safe").load(path.read_text())
-    except OSError as exc:
-        raise CalibrationError(f"calibration {path}: cannot read ({exc.strerror})") from None
+        data = YAML(typ="safe").load(read_bounded(path, MAX_BYTES).decode("utf-8"))
+    except OSError as exc:  # FileProblem among them: not a regular file, too large
+        raise CalibrationError(f"calibration {path}: cannot read ({exc.strerror or exc})") \
+            from None
+    except UnicodeDecodeError as exc:
+        raise CalibrationError(f"calibration {path}: not UTF-8 text (byte {exc.start})") \
+            from None
     except YAMLError as exc:
         raise CalibrationError(f"calibration {path}: not YAML "
                                f"({str(exc).splitlines()[0]})") from None

@@ -226,3 +226,12 @@ def test_the_cli_refuses_a_fifo_in_one_line_and_exits_2(tmp_path):
     assert done.returncode == 2
     assert f"{fifo}:1:1: not a regular file (a FIFO); refusing to read it" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_a_testbed_naming_a_device_file_for_its_calibration_is_refused(lab):
+    testbed = lab.root / "testbeds" / "chamber-3x3.yaml"
+    testbed.write_text(testbed.read_text() + "calibration: /dev/zero\n")
+    path = protocol(lab, f"trials:\n{TRIAL}")
+    problems = finishes(lambda: problems_of(load_protocol, path))
+    assert any("calibration /dev/zero: cannot read (not a regular file (a character device)"
+               in p.message for p in problems), problems
