@@ -156,6 +156,11 @@ def validate(model: type[BaseModel], source: Source) -> tuple[Any, list[Problem]
         return None, [_problem(source, error, notes) for error in exc.errors()]
 
 
+_NEEDED_TO_CHECK = ("name", "testbed", "devices")
+"""Header keys without which the trials cannot be checked; any other that fails validation is
+dropped for the check (its problem is already reported)."""
+
+
 def _partial(source: Source) -> tuple[Protocol | None, list[tuple[int, Any]]]:
     """The protocol's header and each trial entry that validates on its own.
 
@@ -176,7 +181,7 @@ def _partial(source: Source) -> tuple[Protocol | None, list[tuple[int, Any]]]:
                 if loc and loc[0] == "defaults" and len(loc) > 1 and isinstance(
                         data.get("defaults"), dict):
                     data["defaults"] = {k: v for k, v in data["defaults"].items() if k != loc[1]}
-                elif loc and loc[0] in ("defaults", "seed", "description"):
+                elif loc and loc[0] not in _NEEDED_TO_CHECK:  # left to its built-in default
                     data.pop(loc[0], None)
                 else:
                     return None, []  # name, testbed or devices: nothing to check against

@@ -10,8 +10,13 @@ prefix. Positions are 1-based; an unknown key is placed at the key, other proble
 from __future__ import annotations
 
 import textwrap
+from pathlib import Path
+
+import pytest
 
 from aerosafe_daq.protocol import load_protocol
+from aerosafe_daq.protocol.loader import _problem
+from aerosafe_daq.protocol.source import parse_yaml
 from tests.conftest import problems_of
 
 HEADER = """
@@ -113,3 +118,51 @@ def test_a_bad_default_drops_only_itself_when_the_trials_are_checked(lab):
         (8, 13, "'-5 s' is negative; a duration here must be zero or more"),
         (10, 25, "cough cell: cell [7, 7] is outside the 3 x 3 grid (rows 0-2, cols 0-2)"),
     ]
+
+
+def test_any_failing_header_key_but_the_files_is_dropped_for_the_check_of_the_trials(lab):
+    assert shown(lab, """
+    aerosol: 5
+    limits: {trials: 0}
+    defaults: [1]
+    trials:
+      - trial: {cough_cell: [7, 7], orientation: N}
+    """) == [
+        (4, 10, "aerosol: expected text, got 5"),
+        (5, 18, "limits.trials: must be more than 0, got 0"),
+        (6, 11, "defaults: expected a mapping (key: value), got [1]"),
+        (8, 25, "cough cell: cell [7, 7] is outside the 3 x 3 grid (rows 0-2, cols 0-2)"),
+    ]
+
+
+def test_blocking_a_sweep_without_factors_says_it_has_none(lab):
+    assert shown(lab, """
+    defaults: {cough_cell: [1, 1], orientation: N}
+    trials:
+      - sweep: {}
+        order: {blocked: ac}
+    """) == [(7, 12, "cannot block on 'ac': it is not a factor of this sweep (factors: none)")]
+
+
+@pytest.mark.parametrize(("error", "message"), [
+    ({"type": "assertion_error", "loc": ("seed",), "msg": "Assertion failed, seed must be odd"},
+     "seed must be odd"),
+    ({"type": "value_error", "loc": ("seed",), "msg": "no comma here"}, "no comma here"),
+    ({"type": "union_tag_not_found", "loc": ("defaults", "settle"), "msg": "",
+      "ctx": {"discriminator": "'until'"}}, "defaults.settle: missing 'until'"),
+    ({"type": "union_tag_not_found", "loc": ("defaults", "settle"), "msg": ""},
+     "defaults.settle: missing 'tag'"),
+    ({"type": "union_tag_invalid", "loc": ("defaults",), "msg": "",
+      "ctx": {"tag": "x", "expected_tags": "'a', 'b'"}},
+     "defaults: tag 'x' is not one of 'a', 'b'"),
+    ({"type": "string_pattern_mismatch", "loc": ("name",), "msg": "", "input": "y",
+      "ctx": {"pattern": "^x$"}}, "name: expected text matching ^x$, got 'y'"),
+    ({"type": "extra_forbidden", "loc": ("zzz",), "msg": ""}, "unknown key 'zzz'"),
+    ({"type": "some_new_kind", "loc": (), "msg": "said by pydantic"}, "said by pydantic"),
+])
+def test_every_kind_of_error_pydantic_can_give_is_put_in_words(error, message):
+    """What the formatter does with the error kinds our models do not raise today, so that a
+    new field or a pydantic upgrade still gives a readable line (not "None", not a crash)."""
+    source = parse_yaml("name: t\nseed: 1\ndefaults: {settle: {}}\nzzz: 1\n", Path("p.yaml"),
+                        "p.yaml")
+    assert _problem(source, error, notes={}).message == message
