@@ -100,14 +100,16 @@ def test_an_unknown_tag_is_an_error_not_dropped(lab, value):
 
 # ---- limits -----------------------------------------------------------------------------
 def test_repeats_past_the_trial_limit_are_refused_before_expanding(lab):
-    path = protocol(lab, trials(1_000_000_000))
+    # 200,000 rather than a billion: a check that came after the expansion must fail this test
+    # in seconds (mutation testing runs it against such code), not exhaust the machine
+    path = protocol(lab, trials(200_000))
     problems = finishes(lambda: problems_of(load_protocol, path))
     assert_problem(problems, path, line_of(path, "repeats"),
-                   "1000000000 trials, more than limits.trials (10000)")
+                   "200000 trials, more than limits.trials (10000)")
 
 
 def test_a_sweep_whose_product_is_past_the_limit_is_refused_before_walking_it(lab):
-    minutes = ", ".join(f"{m} min" for m in range(1, 41))
+    minutes = ", ".join(f"{m} min" for m in range(1, 11))
     path = protocol(lab, f"""
     trials:
       - sweep:
@@ -118,9 +120,9 @@ def test_a_sweep_whose_product_is_past_the_limit_is_refused_before_walking_it(la
           record: [{minutes}]
     """)
     problems = finishes(lambda: problems_of(load_protocol, path))
-    # 9 cells x 4 x 9 x 40 x 40 = 518,400 combinations, checked without resolving one
+    # 9 cells x 4 x 9 x 10 x 10 = 32,400 combinations, checked without resolving one
     assert_problem(problems, path, line_of(path, "cough_cell: all"),
-                   "this sweep has 518400 trials")
+                   "this sweep has 32400 trials")
 
 
 def test_the_trial_limit_counts_the_whole_protocol_and_can_be_raised(lab):
