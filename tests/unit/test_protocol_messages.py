@@ -166,3 +166,15 @@ def test_every_kind_of_error_pydantic_can_give_is_put_in_words(error, message):
     source = parse_yaml("name: t\nseed: 1\ndefaults: {settle: {}}\nzzz: 1\n", Path("p.yaml"),
                         "p.yaml")
     assert _problem(source, error, notes={}).message == message
+
+
+def test_a_choice_outside_its_list_and_a_trial_missing_a_field(lab):
+    assert shown(lab, """
+    trials:
+      - trial: {cough_cell: [1, 1], orientation: N,
+                purifier: {cell: policy, objective: fastest}}
+      - trial: {cough_cell: [1, 1]}
+    """) == [
+        (6, 49, "trials[0].trial.purifier.objective: 'fastest' is not 'mrt' or 'exposure'"),
+        (7, 12, "no orientation: give it in the trial, the sweep or defaults"),
+    ]
