@@ -237,3 +237,18 @@ def test_a_testbed_naming_a_device_file_for_its_calibration_is_refused(lab):
     problems = finishes(lambda: problems_of(load_protocol, path))
     assert any("calibration /dev/zero: cannot read (not a regular file (a character device)"
                in p.message for p in problems), problems
+
+
+def test_limits_left_at_their_defaults_are_not_hashed_at_all(lab, monkeypatch):
+    """What makes an old session resumable: the hashed protocol has no ``limits`` entry unless
+    the protocol sets one, so a future change of the defaults changes no old hash either."""
+    from aerosafe_daq.protocol import loader
+
+    hashed: list[dict] = []
+    dumps = loader.json.dumps
+    monkeypatch.setattr(loader.json, "dumps", lambda value, **kw: (hashed.append(value),
+                                                                   dumps(value, **kw))[1])
+    load_protocol(protocol(lab, trials(1), "a.yaml"))
+    load_protocol(protocol(lab, trials(1) + "limits: {trials: 20000}\n", "b.yaml"))
+    assert "limits" not in hashed[0]["protocol"]
+    assert hashed[1]["protocol"]["limits"]["trials"] == 20000
