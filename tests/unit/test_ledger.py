@@ -125,3 +125,28 @@ def test_a_trial_ended_without_starting_and_values_that_are_not_json(tmp_path):
     path = tmp_path / "ledger.jsonl"
     path.write_text(path.read_text() + "\n\n" + lines(start(8)))
     assert read_ledger(path).status == {7: "skipped", 8: "running"}
+
+
+@pytest.mark.parametrize(("line", "why"), [
+    ('[1, 2]', "not a ledger line (not a JSON object)"),
+    ('{"kind": "trial_start", "trial": 0, "attempt": "2"}',
+     "not a ledger line (attempt '2' is not a whole number)"),
+    ('{"kind": "trial_start", "trial": 0, "attempt": true}',
+     "not a ledger line (attempt True is not a whole number)"),
+    (b"\xff\xfe".decode("latin-1"), "not a ledger line (not JSON)"),
+])
+def test_a_bad_line_before_the_last_is_named_by_its_number(tmp_path, line, why):
+    path = tmp_path / "ledger.jsonl"
+    path.write_bytes(lines(start(0)).encode() + line.encode("latin-1") + b"\n"
+                     + lines(end(0, "done")).encode())
+    with pytest.raises(LedgerError) as info:
+        read_ledger(path)
+    assert str(info.value) == f"{path}:2: {why}"
+
+
+def test_a_status_is_kept_printable_and_short(tmp_path):
+    """A status is shown on the terminal (``recover`` names what is left to run)."""
+    path = tmp_path / "ledger.jsonl"
+    path.write_text(lines(start(0), end(0, "\x1b[2J" + "x" * 60), start(1), end(1, "y" * 40)))
+    status = read_ledger(path).status
+    assert status[0] == "x" * 39 + "\u2026" and status[1] == "y" * 40
