@@ -289,12 +289,12 @@ def _problem(source: Source, error: dict, notes: dict) -> Problem:
     elif kind == "literal_error":
         message = f"{snippet(error['input'])} is not {ctx.get('expected')}"
     elif kind in _MESSAGES:
-        message = f"{_MESSAGES[kind]}, got {_show(error.get('input'))}"
+        message = f"{_MESSAGES[kind]}, got {snippet(error.get('input'))}"
     elif kind in _BOUNDS:
-        message = f"{_BOUNDS[kind].format(**ctx)}, got {_show(error.get('input'))}"
+        message = f"{_BOUNDS[kind].format(**ctx)}, got {snippet(error.get('input'))}"
     elif kind == "string_pattern_mismatch":
         wanted = _PATTERNS.get(str(ctx.get("pattern")), f"text matching {ctx.get('pattern')}")
-        message = f"expected {wanted}, got {_show(error.get('input'))}"
+        message = f"expected {wanted}, got {snippet(error.get('input'))}"
     else:
         message = error["msg"]
     return source.problem(path, f"{where}: {message}" if where else message)
@@ -305,10 +305,6 @@ def _dotted(path: tuple) -> str:
     for part in path:
         out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
     return out
-
-
-def _show(value: Any) -> str:
-    return snippet(value)
 
 
 def _mapping(source: Source, what: str, model: type[BaseModel]) -> Source:

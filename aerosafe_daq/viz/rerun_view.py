@@ -77,8 +77,8 @@ def save_session(session: Session, path: Path, *, trial: int | None = None) -> V
     testbed = tracks.session_testbed(session.meta)
     window = window_of(session, trial)
     pm, events = shown(session, window)
-    problem = recording_problem(session)
-    mics = audio_mics(session) if problem is None else []
+    summary, problem = _recording(session)  # the file's summary, read once
+    mics = _mics(summary)
     recording_id = session.id if trial is None else f"{session.id}-trial-{trial}"
     rec = rr.RecordingStream(scene.APP_ID, recording_id=recording_id)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -126,31 +126,24 @@ def shown(session: Session, window: Window) -> tuple[pd.DataFrame, pd.DataFrame]
     return pm, events
 
 
-def recording_problem(session: Session) -> str | None:
-    """Why ``recording.mcap`` cannot be read for the poses and audio, or None when it can (or
-    there is none). The tables still show; the message says what to do."""
-    path = session.path / MCAP_NAME
-    if not path.is_file():
-        return None
-    try:
-        with open(path, "rb") as f:
-            make_reader(f).get_summary()
-    except Exception as exc:  # noqa: BLE001 - any damage: empty, torn, bit-flipped, not MCAP
-        return (f"{path}: cannot be read ({type(exc).__name__}), so the rovers' poses and the "
-                f"audio are left out; `aerosafe recover {session.path}` may salvage them")
-    return None
-
-
-def audio_mics(session: Session) -> list[str]:
-    """The microphones of the recording, by their ``/audio/<mic>`` topics (none if no audio)."""
-    path = session.path / MCAP_NAME
-    if not path.is_file():
-        return []
-    with open(path, "rb") as f:
-        summary = make_reader(f).get_summary()
+def _mics(summary: Any) -> list[str]:
     channels = summary.channels.values() if summary is not None else []
     return sorted(c.topic.removeprefix("/audio/") for c in channels
                   if c.topic.startswith("/audio/"))
+
+
+def _recording(session: Session) -> tuple[Any, str | None]:
+    """The recording's summary (None for none or a torn file) and why it cannot be read."""
+    path = session.path / MCAP_NAME
+    if not path.is_file():
+        return None, None
+    try:
+        with open(path, "rb") as f:
+            return make_reader(f).get_summary(), None
+    except Exception as exc:  # noqa: BLE001 - any damage: empty, torn, bit-flipped, not MCAP
+        return None, (f"{path}: cannot be read ({type(exc).__name__}), so the rovers' poses "
+                      f"and the audio are left out; `aerosafe recover {session.path}` may "
+                      "salvage them")
 
 
 def build(rec: Any, session: Session, testbed: Any, window: Window, pm: pd.DataFrame,
