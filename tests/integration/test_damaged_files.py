@@ -11,6 +11,7 @@ Also the ``--out`` paths that cannot be written, before any device opens or any 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -44,6 +45,12 @@ KNOWN_DAMAGE = [("truncate", 0.0), ("truncate", 8 / 1e6), ("truncate", 0.33),
                 ("truncate", 0.97), ("flip", [0.5]), ("flip", [0.02, 0.6, 0.99]),
                 ("replace", b"\x89MCAP0\r\n"), ("replace", bytes(range(256)))]
 runner = CliRunner()
+
+
+def case_id(value) -> str:
+    """A test id of letters, digits and dashes: a case's repr holds brackets, spaces, quotes
+    and escapes, which a test id passed back to pytest (``file::test[id]``) cannot select."""
+    return re.sub(r"[^A-Za-z0-9_.]+", "-", repr(value)).strip("-")[:48]
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +119,7 @@ def test_a_damaged_recording_never_ends_in_a_traceback(finished, tmp_path, how):
     check_recording(finished, tmp_path, how)
 
 
-@pytest.mark.parametrize("how", KNOWN_DAMAGE, ids=repr)
+@pytest.mark.parametrize("how", KNOWN_DAMAGE, ids=case_id)
 def test_a_recording_damaged_as_crashes_and_disks_do(finished, tmp_path, how):
     check_recording(finished, tmp_path, how)
 
@@ -151,7 +158,7 @@ def test_a_damaged_ledger_never_ends_in_a_traceback(finished, tmp_path, lines):
 
 @pytest.mark.parametrize("lines", [[b"\xff\xfe"], [b"[1, 2]"], [b'{"kind": "trial_start", '
                                    b'"trial": 0, "attempt": "2"}', b"{}"], [b'"text"', b"nul\0"]],
-                         ids=repr)
+                         ids=case_id)
 def test_a_ledger_damaged_by_hand(finished, tmp_path, lines):
     check_ledger(finished, tmp_path, lines)
 
@@ -182,7 +189,7 @@ def test_a_damaged_session_json_never_ends_in_a_traceback(finished, tmp_path, va
 
 @pytest.mark.parametrize("value", [[1, 2], "text", None, {"testbed": [1]},
                                    {"testbed": {"sensors": 3}, "protocol_file": 7},
-                                   {"realised_order": "x", "session": {}}], ids=repr)
+                                   {"realised_order": "x", "session": {}}], ids=case_id)
 def test_a_session_json_of_the_wrong_shape(finished, tmp_path, value):
     check_session_json(finished, tmp_path, value)
 
@@ -205,7 +212,7 @@ def test_a_damaged_table_never_ends_in_a_traceback(finished, tmp_path, table, ho
 
 
 @pytest.mark.parametrize("table", ["pm.parquet", "trials.parquet", "events.parquet"])
-@pytest.mark.parametrize("how", [("truncate", 0.5), ("flip", [0.5])], ids=repr)
+@pytest.mark.parametrize("how", [("truncate", 0.5), ("flip", [0.5])], ids=case_id)
 def test_a_torn_table(finished, tmp_path, table, how):
     check_table(finished, tmp_path, table, how)
 
@@ -228,7 +235,7 @@ def test_a_damaged_model_json_is_refused_in_one_line(model, tmp_path, value):
 
 
 @pytest.mark.parametrize("value", [[1], "x", {"model": 3}, {"model": "mean", "params": []}],
-                         ids=repr)
+                         ids=case_id)
 def test_a_model_json_of_the_wrong_shape(model, tmp_path, value):
     check_model_json(model, tmp_path, value)
 
@@ -242,7 +249,7 @@ def check_model_json(model: Path, tmp_path: Path, value) -> None:
 
 
 # ---- where output goes --------------------------------------------------------------------
-@pytest.mark.parametrize("where", ["a-file", "a-file/below", "/proc/aerosafe-test"])
+@pytest.mark.parametrize("where", ["a-file", "a-file/below", "/proc/aerosafe-test"], ids=case_id)
 def test_an_out_that_cannot_be_written_fails_before_anything_runs(finished, tmp_path, where):
     (tmp_path / "a-file").write_text("in the way")
     out = Path(where) if where.startswith("/") else tmp_path / where

@@ -280,7 +280,7 @@ def test_recorder_refuses_to_overwrite_a_recording(tmp_path, clock):
 
 
 @pytest.mark.parametrize("content", [b"", b"definitely not an mcap file\n" * 40,
-                                     b"\x89MCA"])
+                                     b"\x89MCA"], ids=["empty", "text", "a-torn-magic"])
 def test_recover_a_file_that_is_not_a_recording_says_so_in_one_line(tmp_path, content):
     (tmp_path / "recording.mcap").write_bytes(content)
     with pytest.raises(SalvageError) as info:
