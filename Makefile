@@ -58,9 +58,7 @@ bench: $(VENV)/.stamp-dev
 MUTANTS ?=
 mutate: $(VENV)/.stamp-dev
 	$(PIP) install --quiet 'mutmut>=3.3'
-	rm -rf mutants
-	$(BIN)/mutmut run $(MUTANTS)
-	$(BIN)/python scripts/mutation_report.py
+	$(BIN)/python scripts/mutate.py $(MODULES) $(if $(MUTANTS),--mutants '$(MUTANTS)')
 
 corpus: $(VENV)/.stamp-demo
 	$(BIN)/python analysis/make_corpus.py

@@ -21,9 +21,9 @@ TARGET = 0.85
 LINE = re.compile(r"^\s*(?P<name>\S+): (?P<status>.+)$")
 
 
-def results(mutmut: str) -> list[tuple[str, str]]:
+def results(mutmut: str, folder: Path | None = None) -> list[tuple[str, str]]:
     out = subprocess.run([mutmut, "results", "--all", "true"], capture_output=True, text=True,
-                         check=True).stdout
+                         check=True, cwd=folder).stdout
     return [(m["name"], m["status"].strip()) for m in map(LINE.match, out.splitlines()) if m]
 
 
@@ -34,14 +34,13 @@ def module_of(name: str) -> str:
     return ".".join(p for p in parts[:-1]) if len(parts) > 1 else head
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", action="store_true", help="print JSON only")
-    args = ap.parse_args()
+def report_of(folders: list[Path | None]) -> dict[str, dict]:
+    """Killed / checked per module over the mutmut runs in ``folders`` (None: this one)."""
     mutmut = str(Path(sys.executable).with_name("mutmut"))
     by_module: dict[str, dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
-    for name, status in results(mutmut):
-        by_module[module_of(name)][status].append(name)
+    for folder in folders:
+        for name, status in results(mutmut, folder):
+            by_module[module_of(name)][status].append(name)
     report = {}
     for module, statuses in sorted(by_module.items()):
         unchecked = len(statuses.get("not checked", []))
@@ -52,9 +51,10 @@ def main() -> int:
                           "target": TARGET,
                           "not_killed": {s: names for s, names in statuses.items()
                                          if s not in ("killed", "not checked")}}
-    if args.json:
-        print(json.dumps(report, indent=2))
-        return 0
+    return report
+
+
+def print_report(report: dict[str, dict]) -> None:
     for module, r in report.items():
         if not r["checked"]:
             print(f"{module}: not run ({r['not_checked']} mutants)")
@@ -65,6 +65,17 @@ def main() -> int:
         for status, names in r["not_killed"].items():
             for name in names:
                 print(f"    {status}: {name}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print JSON only")
+    args = ap.parse_args()
+    report = report_of([None])
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print_report(report)
     return 0
 
 
