@@ -111,7 +111,7 @@ def _block_metrics(t: np.ndarray, c: np.ndarray, params: ResidenceParams) -> dic
     j0 = int(np.searchsorted(t, 0.0, side="left"))
     ta, ca = t[j0:], c[:, j0:]
     n = ta.size
-    if n == 0:
+    if n == 0 or m == 0:
         nan = np.full(m, np.nan)
         return {"baseline": baseline, "noise": noise, "peak": nan, "t_peak_s": nan,
                 "mrt_s": nan, "t_mean_s": nan, "tau_s": nan, "decay_per_h": nan,
@@ -142,7 +142,8 @@ def _block_metrics(t: np.ndarray, c: np.ndarray, params: ResidenceParams) -> dic
     moment -= baseline * span_t
     peak_excess = peak - baseline
     with np.errstate(invalid="ignore", divide="ignore"):
-        t_mean = np.where(area > 0, moment / area, np.nan)
+        # no excess (peak at the baseline): 0 / 0, whatever the rounding leaves in the area
+        t_mean = np.where((area > 0) & (peak_excess > 0), moment / area, np.nan)
         tau = np.where((area > 0) & (peak_excess > 0), area / peak_excess, np.nan)
 
     k, points, k_range = _decay(ta, c, j0, ip, baseline, peak_excess, delta, params)
@@ -179,7 +180,7 @@ def time_to_baseline(t: np.ndarray, excess: np.ndarray, delta: np.ndarray | floa
     t, e = t[j0:], e[:, j0:]
     m, n = e.shape
     d = np.broadcast_to(np.asarray(delta, dtype=float), (m,))
-    if n == 0:
+    if n == 0 or m == 0:
         return np.full(m, np.nan), np.zeros(m, bool)
     valid = np.isfinite(e)
     has = valid.any(axis=1)
