@@ -11,7 +11,10 @@ mutmut, and then prints every module's kill rate against the 85 % target
     .venv/bin/python scripts/mutate.py                     # every module
     .venv/bin/python scripts/mutate.py residence.metrics   # the modules whose name holds it
     .venv/bin/python scripts/mutate.py engine --mutants 'aerosafe_daq.orchestrator.engine.x*_check*'
+    .venv/bin/python scripts/mutate.py compartment --sample 300   # a random 300 of its mutants
     .venv/bin/python scripts/mutate.py --report            # the report of the last runs only
+
+A sample's kill rate is printed with its 95 % interval (Wilson), the rest counted as not run.
 
 Uncommitted changes are not tested (the clone is of HEAD): commit first.
 """
@@ -19,6 +22,9 @@ Uncommitted changes are not tested (the clone is of HEAD): commit first.
 from __future__ import annotations
 
 import argparse
+import fnmatch
+import json
+import random
 import re
 import shutil
 import subprocess
@@ -72,6 +78,28 @@ def prepare(module: str, tests: list[str]) -> Path:
     return folder
 
 
+def mutant_names(folder: Path) -> list[str]:
+    """Every mutant mutmut generated in ``folder`` (from its ``mutants/**/*.meta`` files)."""
+    names: list[str] = []
+    for meta in sorted((folder / "mutants").rglob("*.meta")):
+        names += json.loads(meta.read_text())["exit_code_by_key"]
+    return names
+
+
+def sampled(folder: Path, children: int, patterns: list[str], size: int, seed: int) -> list[str]:
+    """``size`` mutants drawn at random (``seed``) from those matching ``patterns`` (all when
+    none). mutmut generates the mutants and collects which tests reach them first: a run for a
+    name that matches nothing does that and stops."""
+    mutmut = str(Path(sys.executable).with_name("mutmut"))
+    subprocess.run([mutmut, "run", "--max-children", str(children), "-none-"], cwd=folder,
+                   capture_output=True)
+    names = [n for n in mutant_names(folder)
+             if not patterns or any(fnmatch.fnmatch(n, p) for p in patterns)]
+    if not names:
+        raise SystemExit(f"error: {folder.name}: no mutant matches {patterns or 'anything'}")
+    return sorted(random.Random(seed).sample(names, min(size, len(names))))
+
+
 def run(folder: Path, children: int, names: list[str]) -> float:
     start = time.monotonic()
     mutmut = str(Path(sys.executable).with_name("mutmut"))
@@ -86,6 +114,9 @@ def main() -> int:
                     "these (default: every module)")
     ap.add_argument("--mutants", nargs="*", default=[],
                     help="mutant names or globs to run (default: every mutant of the module)")
+    ap.add_argument("--sample", type=int, metavar="N",
+                    help="run N mutants drawn at random from each module (or from --mutants)")
+    ap.add_argument("--seed", type=int, default=0, help="the sample's seed (default 0)")
     ap.add_argument("--children", type=int, default=2, help="mutants run at once (default 2)")
     ap.add_argument("--report", action="store_true", help="print the last runs' report only")
     args = ap.parse_args()
@@ -101,7 +132,10 @@ def main() -> int:
                   file=sys.stderr)
         for module, tests in chosen.items():
             print(f"== {dotted(module)}: {len(tests)} test files", flush=True)
-            seconds = run(prepare(module, tests), args.children, args.mutants)
+            folder = prepare(module, tests)
+            names = (sampled(folder, args.children, args.mutants, args.sample, args.seed)
+                     if args.sample else args.mutants)
+            seconds = run(folder, args.children, names)
             print(f"== {dotted(module)}: {seconds / 60:.1f} min", flush=True)
     folders = [WORK / dotted(m).removeprefix("aerosafe_daq.") for m in chosen]
     print_report(report_of([f for f in folders if (f / "mutants").is_dir()]))

@@ -34,6 +34,17 @@ def module_of(name: str) -> str:
     return ".".join(p for p in parts[:-1]) if len(parts) > 1 else head
 
 
+def wilson(killed: int, checked: int, z: float = 1.96) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a kill rate measured on ``checked`` mutants: the
+    spread of a rate measured on a random sample (exact, 0 wide, when every mutant ran)."""
+    if not checked:
+        return (0.0, 1.0)
+    p = killed / checked
+    centre = (p + z * z / (2 * checked)) / (1 + z * z / checked)
+    half = z * (p * (1 - p) / checked + z * z / (4 * checked ** 2)) ** 0.5 / (1 + z * z / checked)
+    return (round(max(0.0, centre - half), 3), round(min(1.0, centre + half), 3))
+
+
 def report_of(folders: list[Path | None]) -> dict[str, dict]:
     """Killed / checked per module over the mutmut runs in ``folders`` (None: this one)."""
     mutmut = str(Path(sys.executable).with_name("mutmut"))
@@ -48,6 +59,7 @@ def report_of(folders: list[Path | None]) -> dict[str, dict]:
         killed = len(statuses.get("killed", []))
         report[module] = {"killed": killed, "checked": checked, "not_checked": unchecked,
                           "kill_rate": round(killed / checked, 3) if checked else None,
+                          "interval": wilson(killed, checked),
                           "target": TARGET,
                           "not_killed": {s: names for s, names in statuses.items()
                                          if s not in ("killed", "not checked")}}
@@ -60,8 +72,11 @@ def print_report(report: dict[str, dict]) -> None:
             print(f"{module}: not run ({r['not_checked']} mutants)")
             continue
         flag = "" if r["kill_rate"] >= TARGET else "  BELOW TARGET"
+        low, high = r["interval"]
+        sample = (f", a sample: {r['not_checked']} not run, 95 % interval {low:.1%} to "
+                  f"{high:.1%}" if r["not_checked"] else "")
         print(f"{module}: {r['killed']}/{r['checked']} killed ({r['kill_rate']:.1%}){flag}"
-              + (f", {r['not_checked']} not run" if r["not_checked"] else ""))
+              + sample)
         for status, names in r["not_killed"].items():
             for name in names:
                 print(f"    {status}: {name}")
