@@ -91,7 +91,7 @@ def sampled(folder: Path, children: int, patterns: list[str], size: int, seed: i
     none). mutmut generates the mutants and collects which tests reach them first: a run for a
     name that matches nothing does that and stops."""
     mutmut = str(Path(sys.executable).with_name("mutmut"))
-    subprocess.run([mutmut, "run", "--max-children", str(children), "-none-"], cwd=folder,
+    subprocess.run([mutmut, "run", "--max-children", str(children), "no.such.mutant"], cwd=folder,
                    capture_output=True)
     names = [n for n in mutant_names(folder)
              if not patterns or any(fnmatch.fnmatch(n, p) for p in patterns)]
