@@ -1,8 +1,9 @@
 """The kill rate per module of the last ``mutmut run`` (``make mutate``), as JSON and a table.
 
 mutmut names each mutant ``<module>.<function>__mutmut_<n>``; this groups ``mutmut results
---all true`` by module and prints killed / total against the 85 % target, then the surviving
-mutants' names (``mutmut show NAME`` prints each diff).
+--all true`` by module and prints killed / total against the 85 % target (a mutant that hangs
+its tests counts as killed: they never pass), then the surviving mutants' names
+(``mutmut show NAME`` prints each diff).
 
     .venv/bin/python scripts/mutation_report.py [--json]
 """
@@ -56,13 +57,14 @@ def report_of(folders: list[Path | None]) -> dict[str, dict]:
     for module, statuses in sorted(by_module.items()):
         unchecked = len(statuses.get("not checked", []))
         checked = sum(len(v) for v in statuses.values()) - unchecked
-        killed = len(statuses.get("killed", []))
+        # a mutant that makes its tests hang is caught too: the run never passes
+        killed = len(statuses.get("killed", [])) + len(statuses.get("timeout", []))
         report[module] = {"killed": killed, "checked": checked, "not_checked": unchecked,
                           "kill_rate": round(killed / checked, 3) if checked else None,
                           "interval": wilson(killed, checked),
                           "target": TARGET,
                           "not_killed": {s: names for s, names in statuses.items()
-                                         if s not in ("killed", "not checked")}}
+                                         if s not in ("killed", "timeout", "not checked")}}
     return report
 
 
