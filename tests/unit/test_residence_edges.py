@@ -436,6 +436,23 @@ def test_more_than_one_block_of_curves_equals_one_curve_at_a_time():
                 assert together[key][i] == alone[key][0], key
 
 
+def test_more_curves_than_samples_gives_a_figure_for_every_curve():
+    """Blocks are counted in curves, not samples: 600 curves of a 100-sample record (10 s
+    steps, 30 s before the release) are 3 blocks, each curve its own decay."""
+    t = np.arange(-30.0, 970.0, 10.0)
+    k = np.linspace(0.005, 0.02, 600)
+    c = BASE + np.where(t >= 0, 500.0 * np.exp(-k[:, None] * np.clip(t, 0, None)), 0.0)
+    r = residence_metrics(t, c)
+    assert r["peak"].shape == (600,) and np.all(r["peak"] == BASE + 500.0)
+    # no noise: delta is the 1 ug/m3 floor, and the return the first 10 s step past
+    # ln(500 / 1) / k; the slowest curves' 30 s hold does not fit in the record: not returned
+    crossing = np.log(500.0) / k
+    fits = np.ceil(crossing / 10.0) * 10.0 + 30.0 <= t[-1]
+    assert fits.any() and not fits.all()
+    np.testing.assert_array_equal(r["returned"], fits)
+    np.testing.assert_array_equal(r["mrt_s"][fits], np.ceil(crossing[fits] / 10.0) * 10.0)
+
+
 def test_zero_curves_give_empty_figures():
     r = residence_metrics(T, np.empty((0, T.size)))
     assert_dtypes(r, 0)
