@@ -53,11 +53,13 @@ lint: $(VENV)/.stamp-dev
 bench: $(VENV)/.stamp-dev
 	@for b in benchmarks/bench_*.py; do [ -e "$$b" ] || continue; $(BIN)/python $$b; done
 
-# Mutation testing of the science and safety core ([tool.mutmut] in pyproject.toml; hours for
-# all of it on 2 cores): MUTANTS='aerosafe_daq.orchestrator.ledger*' runs one module's.
+# Mutation testing of the science and safety core, each module in its own copy against its
+# own tests ([tool.aerosafe.mutation.modules] in pyproject.toml; scripts/mutate.py):
+# MODULES=orchestrator.ledger runs one module, MUTANTS='<glob>' some of its mutants.
+MODULES ?=
 MUTANTS ?=
 mutate: $(VENV)/.stamp-dev
-	$(PIP) install --quiet 'mutmut>=3.3'
+	$(PIP) install --quiet 'mutmut>=3.10,<4'
 	$(BIN)/python scripts/mutate.py $(MODULES) $(if $(MUTANTS),--mutants '$(MUTANTS)')
 
 corpus: $(VENV)/.stamp-demo
