@@ -42,6 +42,8 @@ def recover(session: Path = typer.Argument(..., help="The session folder.")) -> 
         print(f"rebuilt {len(summary.audio_files)} audio file(s) in {session / 'audio'}")
     if summary.audio_problem:
         print(f"audio: {summary.audio_problem}")
+    if summary.meta_problem:
+        print(f"session.json: {summary.meta_problem}")
     for placed in summary.placed:
         if placed.outcome == "kept":
             beside = f"; the salvage is in {placed.aside}" if placed.aside else ""

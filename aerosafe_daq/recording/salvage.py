@@ -18,7 +18,6 @@ that gives back nothing at all (a header-only, damaged or foreign file) raises
 
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
 from collections.abc import Iterator
@@ -80,6 +79,8 @@ class RecoverySummary:
     audio_files: list[Path] = field(default_factory=list)
     """The ``audio/trial-NNNN.flac`` files rebuilt from the recording (and put in place)."""
     audio_problem: str | None = None
+    meta_problem: str | None = None
+    """Why ``session.json`` was left without the recovery's note, when it was."""
     placed: list[Placed] = field(default_factory=list)
     """What became of each rebuilt table and audio file (:mod:`.install`)."""
     previous: Path | None = None
@@ -110,13 +111,19 @@ def _linear(path: Path, summary: RecoverySummary) -> Iterator[tuple]:
         summary.bytes_read = f.tell()
 
 
-def _torn_name(path: Path) -> Path:
-    torn = path.with_name(path.name + ".torn")
+def _free_name(path: Path, suffix: str) -> Path:
+    """``path`` with ``suffix`` (``x.torn``), or the first ``x.torn.N`` not yet taken: what an
+    earlier recover set aside is never overwritten."""
+    free = path.with_name(path.name + suffix)
     n = 1
-    while torn.exists():
-        torn = path.with_name(f"{path.name}.torn.{n}")
+    while free.exists() or free.is_symlink():
+        free = path.with_name(f"{path.name}{suffix}.{n}")
         n += 1
-    return torn
+    return free
+
+
+def _torn_name(path: Path) -> Path:
+    return _free_name(path, ".torn")
 
 
 class Rows:
@@ -402,9 +409,12 @@ def _note_recovery(folder: Path, session: str, summary: RecoverySummary) -> None
     meta_path = folder / SESSION_NAME
     meta = _session_json(folder)
     if meta is None:
-        if meta_path.exists():  # not ours to throw away: kept beside the new one
-            with contextlib.suppress(OSError):
-                os.replace(meta_path, meta_path.with_name(SESSION_NAME + ".unreadable"))
+        if meta_path.exists() or meta_path.is_symlink():  # not ours to throw away: kept
+            try:
+                os.replace(meta_path, _free_name(meta_path, ".unreadable"))
+            except OSError:  # left as it is, without the note, rather than overwritten
+                summary.meta_problem = f"{meta_path} is unreadable and could not be moved aside"
+                return
         meta = {"schema_version": 1, "session": session}
     meta["recovered"] = {
         "messages": summary.total, "per_topic": summary.messages, "tear": summary.tear,

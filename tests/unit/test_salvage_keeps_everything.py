@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
 import shutil
 import signal
 from pathlib import Path
@@ -228,6 +229,38 @@ def test_an_unreadable_session_json_is_kept_aside_and_a_new_one_names_the_folder
     assert meta["schema_version"] == 1 and meta["session"] == "s"
     assert set(pq.read_table(torn_handmade / "pm.parquet").column("session").to_pylist()) \
         == {"s"}
+
+
+def test_an_unreadable_session_json_set_aside_before_is_not_overwritten(torn_handmade):
+    """A second recover of a folder whose session.json is unreadable again keeps both."""
+    (torn_handmade / "session.json.unreadable").write_bytes(b"the first one")
+    (torn_handmade / "session.json").write_bytes(b"{not json")
+    recover(torn_handmade)
+    assert (torn_handmade / "session.json.unreadable").read_bytes() == b"the first one"
+    assert (torn_handmade / "session.json.unreadable.1").read_bytes() == b"{not json"
+    assert json.loads((torn_handmade / "session.json").read_text())["session"] == "s"
+
+
+def test_an_unreadable_session_json_that_cannot_be_moved_is_left_as_it_is(
+        torn_handmade, monkeypatch):
+    """The folder refuses the rename (a read-only mount, another owner): the file stays,
+    byte for byte, the tables are still recovered, and the summary says why the note is
+    missing."""
+    (torn_handmade / "session.json").write_bytes(b"{not json")
+
+    real = os.replace
+
+    def refused(src, dst):
+        if Path(src).name != "session.json":
+            return real(src, dst)
+        raise PermissionError(13, "Permission denied", str(src))
+
+    monkeypatch.setattr("aerosafe_daq.recording.salvage.os.replace", refused)
+    summary = recover(torn_handmade)
+    assert (torn_handmade / "session.json").read_bytes() == b"{not json"
+    assert summary.meta_problem == (f"{torn_handmade / 'session.json'} is unreadable and "
+                                    "could not be moved aside")
+    assert pq.read_table(torn_handmade / "pm.parquet").num_rows > 0
 
 
 def test_each_recover_of_a_torn_file_keeps_it_under_a_new_number(tmp_path):
