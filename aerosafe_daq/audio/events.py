@@ -20,7 +20,11 @@ level itself:
    does.
 
 Live, :class:`EventStream` applies the same rule to the stream, each event final once every
-window that could move it has been scored (about one window after the cough's onset).
+window that could move it has been scored (about one window after the cough's onset). A weak
+event (a hot run's largest rise) is the exception: the stream cannot wait for the run to end,
+so it gives the largest rise so far, with the run's best score so far, once a window past it
+has been scored; a larger rise later in the same run then gives a second event where the whole
+file gives one.
 """
 
 from __future__ import annotations
