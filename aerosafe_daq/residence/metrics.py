@@ -271,8 +271,8 @@ def _time_to_baseline(t, level, ip, last_valid, threshold, hold_s, *, gap_free=F
     end = end[:starts]
     span = int(end[0])
     # held at j: no break from j to end[j] (j itself is below, so it is no break)
-    if (end - idx[:starts] == span).all():  # evenly sampled
-        held = ~_window_any(breaks, span + 1)
+    if (end - idx[:starts] == span).all():  # evenly sampled (at least where a hold fits)
+        held = ~_window_any(breaks, span + 1)[:, :starts]  # a shorter last step fits more
     else:
         seen = np.cumsum(breaks, axis=1, dtype=np.int64)
         held = seen[:, end] == seen[:, :starts]

@@ -69,3 +69,15 @@ def test_an_uneven_time_base_gives_the_first_sample_past_the_crossing():
     crossing = math.log(100 / 3) / 0.01
     assert back[0] and mrt[0] == t[np.searchsorted(t, crossing)]  # 356 s, the 7 s grid's
     assert mrt[0] == pytest.approx(356.0)
+
+
+def test_a_record_whose_last_step_is_shorter_still_gives_the_crossing():
+    """8 s steps ending on a 4 s one (896 s, then 900 s): every hold of 30 s spans 4 steps
+    where it fits, but more windows fit than holds; 100 exp(-t/100) crosses 0.5 at
+    100 ln 200 = 529.8 s, the first sample past it 536 s. A curve that stays up does not
+    return (it crashed on such a record)."""
+    t = np.append(np.arange(0.0, 900.0, 8.0), 900.0)
+    curves = np.stack([100.0 * np.exp(-t / 100.0), np.ones_like(t)])
+    mrt, back = time_to_baseline(t, curves, 0.5, hold_s=30.0)
+    assert back.tolist() == [True, False]
+    assert mrt[0] == 536.0 and np.isnan(mrt[1])
