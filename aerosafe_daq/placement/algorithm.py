@@ -255,7 +255,7 @@ class Placer:
         scale = self.model.norm_.scale_ug_m3
         mask = cell_mask(self.occupied, self.grid.rows, self.grid.cols)
         dose = exposure(t_model, pred, mask) * scale
-        t_fine = np.arange(t_model[0], t_model[-1] + self.step_s / 2, self.step_s)
+        t_fine = _fine_base(t_model[0], t_model[-1], self.step_s)
         curves = np.nanmean(pred, axis=1, keepdims=True) if self.criterion == "room" else pred
         fine = _resample(t_model, curves, t_fine)
         delta = np.full(fine.shape[:2], self.delta_ug_m3 / scale)
@@ -328,6 +328,13 @@ def grid_of(testbed: Testbed, profile: Any = None) -> GridSpec:
     """The model-side description of ``testbed`` (what a model trained on it carries)."""
     profile_dict = profile.model_dump(mode="json") if hasattr(profile, "model_dump") else profile
     return GridSpec.from_testbed(testbed.model_dump(mode="json"), profile_dict)
+
+
+def _fine_base(start: float, end: float, step: float) -> np.ndarray:
+    """``start, start + step, ...`` up to the model's last time ``end``, which it always ends
+    on: never past it (the curve would be extrapolated), nor a sliver short of it."""
+    t = np.arange(start, end, step)
+    return np.append(t[t < end - 1e-6 * step], end)
 
 
 def _resample(t_src: np.ndarray, y: np.ndarray, t_dst: np.ndarray) -> np.ndarray:

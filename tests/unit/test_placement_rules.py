@@ -145,6 +145,15 @@ def test_step_s_is_the_time_base_the_mrt_is_read_on():
     assert Placer(model, BED, step_s=10.0).predict_mrt(situation(), [(0, 1)]).tolist() == [100.0]
 
 
+@pytest.mark.parametrize("step_s", [1.0, 7.0, 8.0, 0.1])
+def test_a_curve_that_never_returns_counts_as_the_end_of_the_horizon(step_s):
+    """The module docstring: the model's horizon is 900 s, whatever the step (the fine base
+    was extended past it, 903 s for 7 s steps, or stopped short, 896 s for 8 s steps)."""
+    model = StepTwin(room_clean_at({}, default=1e9))
+    mrt = Placer(model, BED, step_s=step_s).predict_mrt(situation(), [(0, 1)])
+    assert mrt.tolist() == [900.0]
+
+
 # ---- Algorithm 1: the candidates ---------------------------------------------------------
 def walled() -> tb.Testbed:
     """The chamber with a layout whose boxes stand on (0, 1) and (1, 0): (0, 0) is free but
