@@ -569,17 +569,20 @@ class CompartmentModel(Estimator):
         layout = _layout_for(trials)
         problem = _Problem(trials.grid, trials.conditions, layout)
         t_s = np.asarray(trials.t_s, dtype=float)
-        h = self._half_bin(t_s) if half_s is None else half_s
+        # the trials' own base decides the bins, as it will once the fit has remembered it
+        h = self._half_bin(t_s, base=t_s) if half_s is None else half_s
         return problem, Objective(problem, trials, h, self.tail_scale)
 
-    def _half_bin(self, t_s: np.ndarray) -> float:
+    def _half_bin(self, t_s: np.ndarray, base: np.ndarray | None = None) -> float:
+        """Half a sensor bin: of ``t_s`` when evenly spaced, else of the time base the model
+        was fitted on (``base`` while fitting), its first step."""
         if not self.bin_average:
             return 0.0
         step = np.diff(t_s)
         if step.size and np.allclose(step, step[0]):
             return float(step[0]) / 2
-        base = np.diff(getattr(self, "t_s_", np.array([])))
-        return float(base[0]) / 2 if base.size else 0.0
+        steps = np.diff(getattr(self, "t_s_", np.array([])) if base is None else base)
+        return float(steps[0]) / 2 if steps.size else 0.0
 
     # ---- predict ------------------------------------------------------------------------
     def predict(self, conditions: pd.DataFrame, t_s: np.ndarray | None = None) -> np.ndarray:

@@ -207,3 +207,19 @@ def test_the_objective_of_one_vector_is_a_float_and_of_many_an_array():
     many = objective(np.stack([x, x + 0.1], axis=1))
     assert many.shape == (2,) and many[0] == pytest.approx(one, abs=1e-12)
     assert many[1] == pytest.approx(objective(x + 0.1), rel=1e-12) and many[1] > 0
+
+
+def test_a_fit_on_an_uneven_log_uses_the_bins_its_predictions_use():
+    """On an uneven base (0, 4, 10, 30, ...) a sensor bin is the first step, 4 s: the fit
+    must match bin means of that width, the bins its predictions give once fitted (it matched
+    point values, half-width 0, until the model had a base of its own: a second fit of the
+    same model used a different objective)."""
+    t = np.array([0.0, 4.0, 10.0, 30.0, 60.0, 120.0, 240.0, 480.0, 900.0])
+    frame = conditions([{"cough_row": 0, "cough_col": 0, "orientation": "E"}])
+    y = CompartmentModel.from_rates(GRID, RATES, t_s=t).predict(frame, t)
+    delta = np.full((1, 9), 3e-3)
+    trials = Trials(t, y, delta, mrt(t, y, delta), frame, GRID, Normalization("pm2_5", 1e3))
+    model = CompartmentModel(seed=3, **SMALL)
+    before = model.objective(trials)[1].half_s
+    model.fit(trials)
+    assert before == model.objective(trials)[1].half_s == 2.0
