@@ -49,8 +49,8 @@ def _resolve_sim_files(testbed: Testbed, folder: Path, source: Source
 
     problems: list[Problem] = []
     update: dict[str, str] = {}
-    if testbed.aerosol not in shipped_aerosols():
-        update["aerosol"] = str((folder / testbed.aerosol).resolve())
+    if testbed.aerosol.endswith((".yaml", ".yml")) and testbed.aerosol not in shipped_aerosols():
+        update["aerosol"] = str((folder / testbed.aerosol).resolve())  # a name stays as written
     if testbed.calibration is not None:
         update["calibration"] = str((folder / testbed.calibration).resolve())
     resolved = testbed.model_copy(update=update)
