@@ -315,8 +315,8 @@ def test_every_problem_of_a_testbed_is_reported_at_once_where_it_was_written(lab
 def bed_of(**fields) -> Bed:
     """A 3 x 3 m room on a 3 x 3 grid (1 m cells, centres at 0.5, 1.5, 2.5 m) with ``fields``."""
     return Bed.model_validate({"name": "b", "room": {"size_m": [3.0, 3.0, 2.4]},
-                                   "grid": {"rows": 3, "cols": 3},
-                                   "sensors": [{"id": "pm", "cell": [0, 0]}], **fields})
+                               "grid": {"rows": 3, "cols": 3},
+                               "sensors": [{"id": "pm", "cell": [0, 0]}], **fields})
 
 
 def test_furniture_whose_edge_passes_through_a_cell_centre_covers_the_cell():
@@ -337,10 +337,10 @@ def test_a_sensor_stands_over_its_cell_centre_unless_placed_exactly():
 
 def test_a_path_across_a_large_grid_is_found_at_once(timing):
     """Each cell is settled once, not once per shortest path that reaches it: a 12 x 12 grid
-    has 2.7 million of those to its far corner."""
+    has 2.7 million of those from one corner."""
     bed = Bed.model_validate({"name": "big", "room": {"size_m": [6.0, 6.0, 2.4]},
-                                  "grid": {"rows": 12, "cols": 12},
-                                  "sensors": [{"id": "pm", "cell": [0, 0]}]})
+                              "grid": {"rows": 12, "cols": 12},
+                              "sensors": [{"id": "pm", "cell": [0, 0]}]})
     start = time.perf_counter()
     assert bed.path_length_m((0, 0), (11, 11)) == pytest.approx(22 * 0.5)
     timing("path across a 12 x 12 grid", (time.perf_counter() - start) * 1e3, 10, 2000)
