@@ -1,0 +1,281 @@
+"""The engine's interlocks and settle phase on the simulated clock, as a user sees them: each
+trial's status in trials.parquet and the ledger, the events with their trial numbers, what the
+live status shows (phase, its end, the trial's description), the progress line's "(k/N)", the
+ETA with every pause left out, and the settle rule's edges (a sensor exactly ``within`` away
+counts as settled; the phase ends at its timeout, no reading taken past it).
+
+Every expected value comes from the protocols written here: their durations and timeouts and
+the sim clock's exact times. One fake particle sensor (wrapping the sim's) stands for the
+room, reading a constant before the fog and the constant plus ``offset`` from then on."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+
+from aerosafe_daq.orchestrator import Engine, RunStatus
+from aerosafe_daq.orchestrator.ledger import Ledger, read_ledger
+from aerosafe_daq.protocol import load_protocol
+from aerosafe_daq.recording import Recorder, Session
+from tests.integration.test_engine_sim import sim_devices
+
+BASELINE_S, FOG_S, RECORD_S = 3.0, 1.0, 4.0
+ROOM_UG_M3 = 5.0
+CELLS = [([1, 1], "N"), ([0, 1], "E"), ([2, 1], "S")]
+
+
+def _protocol(lab, settle: str = "{until: none}"):
+    lab.short_protocol(baseline="1 s", record="1 s", fog="1 s")  # writes devices/fast.yaml
+    trials = "\n".join(f"  - trial: {{cough_cell: {cell}, orientation: {heading}}}"
+                       for cell, heading in CELLS)
+    return load_protocol(lab.write("interlocks.yaml", f"""
+name: interlocks
+testbed: testbeds/chamber-3x3.yaml
+devices: devices/fast.yaml
+defaults:
+  baseline: {BASELINE_S:g} s
+  record: {RECORD_S:g} s
+  settle: {settle}
+  cough: {{count: 1, duration: 0.5 s, fog: {FOG_S:g} s}}
+trials:
+{trials}
+"""))
+
+
+class RoomSensor:
+    """The one particle sensor of the run: ``ROOM_UG_M3`` until the fog first goes on, then
+    ``ROOM_UG_M3 + offset``. Notes the clock and the run's status at each reading, and calls
+    ``at(status)`` then (to act mid-run)."""
+
+    def __init__(self, inner, world, status: RunStatus, offset: float = 0.0, at=None):
+        self.inner, self.world, self.status = inner, world, status
+        self.offset, self.at, self.fogged = offset, at, False
+        self.role = inner.role
+        self.seen: list[tuple[float, RunStatus]] = []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def read(self):
+        snap = self.status.snapshot()
+        self.seen.append((self.world.clock.now_s, snap))
+        if self.at is not None:
+            self.at(snap)
+        self.fogged |= self.world.relays["fog"]
+        sample, value = self.inner.read(), ROOM_UG_M3 + (self.offset if self.fogged else 0.0)
+        if sample is None:
+            return None
+        return replace(sample, pm1_0=value, pm2_5=value, pm4_0=value, pm10=value)
+
+
+class WatchedRover:
+    """A rover noting the run's status each time it is sent somewhere (the trial's setup)."""
+
+    def __init__(self, inner, status: RunStatus):
+        self.inner, self.status, self.seen = inner, status, []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def goto(self, cell, heading):
+        self.seen.append(self.status.snapshot())
+        return self.inner.goto(cell, heading)
+
+
+def _engine(plan, folder, *, offset=0.0, at=None, wrap=None, **options):
+    """The engine on the sim testbed with one :class:`RoomSensor` (``pm-11``) and a ledger;
+    ``wrap(devices, world)`` replaces some devices by fakes first."""
+    world, devices = sim_devices(plan, resolution_m=0.3)
+    if wrap is not None:
+        wrap(devices, world)
+    for role in [r for r in devices if r.startswith("sensors.") and r != "sensors.pm-11"]:
+        del devices[role]
+    status = RunStatus()
+    sensor = RoomSensor(devices["sensors.pm-11"], world, status, offset, at)
+    devices["sensors.pm-11"] = sensor
+    devices["cougher.rover"] = WatchedRover(devices["cougher.rover"], status)
+    recorder = Recorder(folder, clock=world.clock)
+    engine = Engine(plan, devices, world.clock, recorder, world=world, status=status,
+                    ledger=Ledger(folder), **options)
+    return engine, recorder, sensor
+
+
+def _run(engine, recorder):
+    engine.ledger.path.parent.mkdir(parents=True, exist_ok=True)
+    with recorder:
+        engine.run()
+    return Session(engine.ledger.path.parent)
+
+
+def _engine_events(session, kind):
+    events = session.events
+    return events[(events.source == "engine") & (events.kind == kind)]
+
+
+# ---- the progress line and the live status of each trial -----------------------------------
+def test_the_progress_line_counts_k_of_n_and_the_status_shows_each_trial_from_its_setup(
+        lab, tmp_path):
+    plan = _protocol(lab)
+    lines: list[str] = []
+    engine, recorder, _ = _engine(plan, tmp_path / "s", progress=lines.append)
+    _run(engine, recorder)
+    starts = [line for line in lines if line.startswith("trial ") and "): " in line]
+    assert [line.split(":")[0] for line in starts] == \
+        ["trial 0 (1/3)", "trial 1 (2/3)", "trial 2 (3/3)"]
+    seen = engine.devices["cougher.rover"].seen  # the status while each rover drive is sent
+    assert [s.trial for s in seen] == [0, 1, 2]
+    for snap, (cell, heading) in zip(seen, CELLS, strict=True):
+        assert snap.phase == "setup"
+        assert snap.phase_ends_s is None  # no countdown left over from the trial before
+        assert snap.description.startswith(f"cough at {cell} {heading}, AC ")
+
+
+# ---- the settle rule's edges ------------------------------------------------------------------
+def test_a_sensor_exactly_within_the_band_counts_as_settled(lab, tmp_path):
+    plan = _protocol(lab, "{until: baseline, within: 3 ug/m3, hold: 2 s, timeout: 30 s}")
+    plan.steps = plan.steps[:1]
+    engine, recorder, _ = _engine(plan, tmp_path / "s", offset=3.0)  # 8 against 5 ug/m3
+    session = _run(engine, recorder)
+    (outcome,) = engine.outcomes
+    assert outcome.status == "done"
+    assert 2.0 <= outcome.settle_s <= 3.0  # the hold, within a sample: not the 30 s timeout
+    settled = _engine_events(session, "settled")
+    assert list(settled.trial) == [0]
+    assert _engine_events(session, "settle timeout").empty
+
+
+def test_the_settle_ends_at_its_timeout_with_no_reading_past_it(lab, tmp_path):
+    timeout_s = 5.0
+    plan = _protocol(lab, f"{{until: baseline, within: 3 ug/m3, hold: 2 s, "
+                          f"timeout: {timeout_s:g} s}}")
+    plan.steps = plan.steps[:1]
+    engine, recorder, sensor = _engine(plan, tmp_path / "s", offset=50.0)  # never back
+    session = _run(engine, recorder)
+    (outcome,) = engine.outcomes
+    assert outcome.settle_s == timeout_s and "settle timed out after 5 s" in outcome.note
+    settle = [(now, snap) for now, snap in sensor.seen if snap.phase == "settle"]
+    began = settle[0][0]
+    # one reading a second from the settle's start, the last one a second before its timeout
+    assert [now - began for now, _ in settle] == pytest.approx([0.0, 1.0, 2.0, 3.0, 4.0])
+    # the live status counts down to the settle's start plus its timeout
+    assert all(snap.phase_ends_s == pytest.approx(began + timeout_s) for _, snap in settle)
+    pm = session.pm
+    assert pm["t"].max() == pytest.approx(RECORD_S + timeout_s - 1.0)
+    timeout = _engine_events(session, "settle timeout")
+    assert list(timeout.trial) == [0] and list(timeout.value) == ['"5 s"']
+    assert session.trials["status"].tolist() == ["done"]
+
+
+# ---- pauses -----------------------------------------------------------------------------------
+def _pause_in_the_record_of(trials: set[int], engine_ref: list):
+    """``at``: ask for a pause at the first reading of each of ``trials``' record phase."""
+    asked: set[int] = set()
+
+    def at(snap):
+        if snap.trial in trials and snap.phase == "record" and snap.trial not in asked:
+            asked.add(snap.trial)
+            engine_ref[0].request_pause()
+
+    return at
+
+
+def test_skip_at_a_pause_ends_that_trial_skipped_and_the_run_goes_on(lab, tmp_path):
+    plan = _protocol(lab)
+    ref: list = []
+    shown = []
+
+    def ask(reason):
+        shown.append((engine.status.phase, engine.status.message, reason))
+        return "skip"
+
+    engine, recorder, _ = _engine(plan, tmp_path / "s", at=_pause_in_the_record_of({1}, ref),
+                                  ask=ask)
+    ref.append(engine)
+    session = _run(engine, recorder)
+    assert shown == [("paused", "paused by the operator", "paused by the operator")]
+    assert [o.status for o in engine.outcomes] == ["done", "skipped", "done"]
+    assert session.trials.sort_values("trial")["status"].tolist() == ["done", "skipped", "done"]
+    assert read_ledger(tmp_path / "s" / "ledger.jsonl").status == \
+        {0: "done", 1: "skipped", 2: "done"}
+    answers = _engine_events(session, "pause answer")
+    assert list(answers.trial) == [1] and list(answers.value) == ['"skip"']
+    assert list(_engine_events(session, "paused").trial) == [1]
+
+
+def test_the_eta_leaves_out_every_pause(lab, tmp_path):
+    """The same plan with two pauses of 2 min (in trials 0 and 1) and without: at each
+    reading of the run the ETA is the same, however long the run stood paused before it."""
+    plan = _protocol(lab)
+    plain, _, plain_sensor = _engine(plan, tmp_path / "plain")
+    _run(plain, _)
+
+    ref: list = []
+
+    def ask(reason):
+        ref[0].clock.sleep(120.0)  # the operator takes two minutes to answer
+        return "resume"
+
+    paused, recorder, paused_sensor = _engine(plan, tmp_path / "paused",
+                                              at=_pause_in_the_record_of({0, 1}, ref), ask=ask)
+    ref.append(paused)
+    session = _run(paused, recorder)
+    assert len(_engine_events(session, "pause answer")) == 2
+    assert session.trials["status"].tolist() == ["done"] * 3
+    etas = [snap.eta_s for _, snap in paused_sensor.seen]
+    assert etas == pytest.approx([snap.eta_s for _, snap in plain_sensor.seen], abs=1e-6)
+
+
+# ---- a remote device's node going away and coming back ----------------------------------------
+class CompressorOnANode:
+    """The compressor relay on a node that goes offline once the fog is on and comes back
+    ``BACK_S`` after the engine first saw it gone (a fake wrapping the sim's relay)."""
+
+    BACK_S = 5.0
+
+    def __init__(self, inner, world):
+        self.inner, self.world, self.role = inner, world, inner.role
+        self.gone_at: float | None = None
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def health(self):
+        now = self.world.clock.now_s
+        if self.gone_at is None and self.world.relays["fog"]:
+            self.gone_at = now
+        away = self.gone_at is not None and now < self.gone_at + self.BACK_S
+        return "node pi-cougher offline (lost)" if away else None
+
+    def set(self, on):
+        if self.health():
+            from aerosafe_daq.devices.base import DeviceNotConnectedError
+
+            raise DeviceNotConnectedError("node pi-cougher offline (lost): set not sent",
+                                          role=self.role)
+        self.inner.set(on)
+
+
+def test_the_run_resumes_within_a_tenth_of_a_second_of_the_node_being_back(lab, tmp_path):
+    plan = _protocol(lab)
+    plan.steps = plan.steps[:1]
+
+    def wrap(devices, world):
+        devices["cougher.compressor"] = CompressorOnANode(devices["cougher.compressor"], world)
+
+    engine, recorder, _ = _engine(plan, tmp_path / "s", wrap=wrap, node_wait_s=60.0,
+                                  ask=lambda reason: pytest.fail("the operator was asked"))
+    session = _run(engine, recorder)
+    assert session.trials["status"].tolist() == ["done"]
+    events = session.events.set_index("kind")
+    paused = events.loc["paused", "time"]
+    back = events.loc["device back", "time"]
+    resumed = events.loc["pause answer", "time"]
+    assert json.loads(events.loc["device back", "value"]) == "cougher.compressor reachable"
+    assert events.loc["pause answer", "trial"] == 0
+    back_after_s = (back - paused).total_seconds()
+    resumed_after_s = (resumed - paused).total_seconds()
+    back_s = CompressorOnANode.BACK_S  # the engine looks every 0.1 s while it waits
+    assert back_s - 1e-6 <= back_after_s <= back_s + 0.1 + 1e-6
+    assert back_after_s <= resumed_after_s <= back_after_s + 0.1 + 1e-6
