@@ -130,6 +130,11 @@ def test_the_progress_line_counts_k_of_n_and_the_status_shows_each_trial_from_it
         assert snap.phase == "setup"
         assert snap.phase_ends_s is None  # no countdown left over from the trial before
         assert snap.description.startswith(f"cough at {cell} {heading}, AC ")
+    session = Session(tmp_path / "s")
+    valve = session.events[(session.events.source == "cougher.compressor")
+                           & (session.events.kind == "on")]
+    assert [json.loads(v)["detail"].split()[:2] for v in valve.value] == [["cough", "1/1"]] * 3
+    assert all({"scheduled_ns", "sent_ns"} <= set(json.loads(v)) for v in valve.value)
 
 
 # ---- the settle rule's edges ------------------------------------------------------------------
@@ -202,6 +207,11 @@ def test_skip_at_a_pause_ends_that_trial_skipped_and_the_run_goes_on(lab, tmp_pa
     answers = _engine_events(session, "pause answer")
     assert list(answers.trial) == [1] and list(answers.value) == ['"skip"']
     assert list(_engine_events(session, "paused").trial) == [1]
+    skipped = _engine_events(session, "skipped")
+    assert list(skipped.trial) == [1] and list(skipped.value) == ['"paused by the operator"']
+    # the next trial's setup still shows why the one before ended
+    assert engine.devices["cougher.rover"].seen[2].message == \
+        "trial 1 skipped: paused by the operator"
 
 
 def test_the_eta_leaves_out_every_pause(lab, tmp_path):
