@@ -137,6 +137,32 @@ def test_the_progress_line_counts_k_of_n_and_the_status_shows_each_trial_from_it
     assert all({"scheduled_ns", "sent_ns"} <= set(json.loads(v)) for v in valve.value)
 
 
+def test_each_cough_of_a_sequence_is_numbered_k_of_n_on_its_valve_event(lab, tmp_path):
+    """Three coughs 2 s apart: the compressor's "on" events say cough 1/3, 2/3 and 3/3, each
+    at its own time (the first fog-on plus the fog, then every interval)."""
+    lab.short_protocol(baseline="1 s", record="1 s", fog="1 s")  # writes devices/fast.yaml
+    plan = load_protocol(lab.write("burst.yaml", f"""
+name: burst
+testbed: testbeds/chamber-3x3.yaml
+devices: devices/fast.yaml
+defaults:
+  baseline: {BASELINE_S:g} s
+  record: 8 s
+  settle: {{until: none}}
+  cough: {{count: 3, duration: 0.5 s, fog: {FOG_S:g} s, interval: 2 s}}
+trials:
+  - trial: {{cough_cell: [1, 1], orientation: N}}
+"""))
+    engine, recorder, _ = _engine(plan, tmp_path / "s")
+    session = _run(engine, recorder)
+    events = session.events
+    valve = events[(events.source == "cougher.compressor") & (events.kind == "on")]
+    assert [json.loads(v)["detail"] for v in valve.value] == ["cough 1/3", "cough 2/3",
+                                                              "cough 3/3"]
+    gaps = valve.time.diff().dropna().dt.total_seconds().round(3).tolist()
+    assert gaps == [2.0, 2.0]
+
+
 # ---- the settle rule's edges ------------------------------------------------------------------
 def test_a_sensor_exactly_within_the_band_counts_as_settled(lab, tmp_path):
     plan = _protocol(lab, "{until: baseline, within: 3 ug/m3, hold: 2 s, timeout: 30 s}")
