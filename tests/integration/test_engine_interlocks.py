@@ -161,6 +161,8 @@ trials:
                                                               "cough 3/3"]
     gaps = valve.time.diff().dropna().dt.total_seconds().round(3).tolist()
     assert gaps == [2.0, 2.0]
+    coughs = _engine_events(session, "cough")  # the marks the analysis counts from
+    assert [json.loads(v)["number"] for v in coughs.value] == [1, 2, 3]
 
 
 # ---- the settle rule's edges ------------------------------------------------------------------
