@@ -15,7 +15,7 @@ from dataclasses import replace
 
 import pytest
 
-from aerosafe_daq.orchestrator import Engine, RunStatus
+from aerosafe_daq.orchestrator import Engine, RunStatus, RunTerminated
 from aerosafe_daq.orchestrator.ledger import Ledger, read_ledger
 from aerosafe_daq.protocol import load_protocol
 from aerosafe_daq.recording import Recorder, Session
@@ -317,3 +317,29 @@ def test_the_run_resumes_within_a_tenth_of_a_second_of_the_node_being_back(lab, 
     back_s = CompressorOnANode.BACK_S  # the engine looks every 0.1 s while it waits
     assert back_s - 1e-6 <= back_after_s <= back_s + 0.1 + 1e-6
     assert back_after_s <= resumed_after_s <= back_after_s + 0.1 + 1e-6
+
+
+# ---- relays off on the way out --------------------------------------------------------------
+def test_a_run_stopped_while_the_fog_is_on_records_the_fog_switched_off_for_safety(
+        lab, tmp_path):
+    """A stop asked while the fog relay is on (the first reading after it went on): the run
+    ends, the fog's last event is "off" with the detail "safety", and nothing is left on."""
+    plan = _protocol(lab)
+    holder = {}
+
+    def stop_in_the_fog(snap):
+        if holder["world"].relays["fog"]:
+            holder["engine"].request_stop("stopped by the test")
+
+    def keep_world(devices, world):
+        holder["world"] = world
+
+    engine, recorder, _ = _engine(plan, tmp_path / "s", at=stop_in_the_fog, wrap=keep_world)
+    holder["engine"] = engine
+    with pytest.raises(RunTerminated, match="stopped by the test"), recorder:
+        engine.run()
+    events = Session(tmp_path / "s").events
+    fog = events[events.source == "cougher.fog"]
+    assert fog.kind.tolist()[-1] == "off"
+    assert json.loads(fog.value.tolist()[-1]) == {"detail": "safety"}
+    assert not any(holder["world"].relays.values())
