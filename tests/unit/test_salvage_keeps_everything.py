@@ -478,3 +478,25 @@ def test_audio_recorded_outside_any_trial_gives_no_file_and_no_error(tmp_path):
     assert summary.messages == {"/audio/array": 3}
     assert summary.audio_files == [] and summary.audio_problem is None
     assert _frames(folder) == {}
+
+
+def test_a_finished_recording_s_tables_skip_each_message_of_an_encoding_not_ours(tmp_path):
+    """An already finished file is only read for its tables: the two cbor-encoded pm
+    messages are not guessed at as JSON (each counted as skipped), the one JSON pm message is
+    the table's one row."""
+    folder = tmp_path / "s"
+    folder.mkdir()
+    messages = [("/pm/pm-99", EPOCH + 1 * S, _pm_body(1.0, 0)),
+                ("/pm/pm-00", EPOCH + 2 * S, _pm_body(2.0, 0)),
+                ("/pm/pm-99", EPOCH + 3 * S, _pm_body(3.0, 0))]
+    (folder / "recording.mcap").write_bytes(_handmade(messages))
+    summary = recover(folder)
+    assert summary.torn_path is None and summary.skipped == 2
+    assert pq.read_table(folder / "pm.parquet").to_pydict()["pm1_0"] == [2.0]
+
+
+def test_a_folder_without_a_recording_is_named_in_the_error(tmp_path):
+    with pytest.raises(SalvageError) as info:
+        recover(tmp_path)
+    assert str(info.value) == (f"{tmp_path / 'recording.mcap'}: no recording here; is this a "
+                               "session folder?")
