@@ -15,7 +15,7 @@ from dataclasses import replace
 
 import pytest
 
-from aerosafe_daq.orchestrator import Engine, RunStatus, RunTerminated
+from aerosafe_daq.orchestrator import Engine, EngineError, RunStatus, RunTerminated
 from aerosafe_daq.orchestrator.ledger import Ledger, read_ledger
 from aerosafe_daq.protocol import load_protocol
 from aerosafe_daq.recording import Recorder, Session
@@ -134,7 +134,8 @@ def test_the_progress_line_counts_k_of_n_and_the_status_shows_each_trial_from_it
     valve = session.events[(session.events.source == "cougher.compressor")
                            & (session.events.kind == "on")]
     assert [json.loads(v)["detail"].split()[:2] for v in valve.value] == [["cough", "1/1"]] * 3
-    assert all({"scheduled_ns", "sent_ns"} <= set(json.loads(v)) for v in valve.value)
+    for v in map(json.loads, valve.value):  # on the sim clock a valve opens when scheduled
+        assert abs(v["scheduled_ns"] - v["sent_ns"]) < 1_000_000
 
 
 def test_each_cough_of_a_sequence_is_numbered_k_of_n_on_its_valve_event(lab, tmp_path):
@@ -229,6 +230,9 @@ def test_skip_at_a_pause_ends_that_trial_skipped_and_the_run_goes_on(lab, tmp_pa
     session = _run(engine, recorder)
     assert shown == [("paused", "paused by the operator", "paused by the operator")]
     assert [o.status for o in engine.outcomes] == ["done", "skipped", "done"]
+    assert engine.outcomes[1].settle_s == 0.0  # it never reached its settle phase
+    notes = session.trials.sort_values("trial")["note"].tolist()
+    assert notes[1] == "paused by the operator"  # once, and as the operator was told
     assert session.trials.sort_values("trial")["status"].tolist() == ["done", "skipped", "done"]
     assert read_ledger(tmp_path / "s" / "ledger.jsonl").status == \
         {0: "done", 1: "skipped", 2: "done"}
@@ -343,3 +347,38 @@ def test_a_run_stopped_while_the_fog_is_on_records_the_fog_switched_off_for_safe
     assert fog.kind.tolist()[-1] == "off"
     assert json.loads(fog.value.tolist()[-1]) == {"detail": "safety"}
     assert not any(holder["world"].relays.values())
+    end = engine.status.snapshot()  # what the UI shows last: no trial is under way
+    assert (end.phase, end.trial) == ("interrupted", None)
+
+
+# ---- the run's status from its start to its end -----------------------------------------------
+@pytest.mark.parametrize("only", [None, {1, 2}])
+def test_the_status_counts_the_trials_done_and_follows_the_clock(lab, tmp_path, only):
+    """Three trials; run whole, or only 1 and 2 (a resume after trial 0): the status counts
+    the trials already done from the first reading on, shows the clock's time at every
+    reading, and ends with no trial and the phase "done"."""
+    plan = _protocol(lab)
+    engine, recorder, sensor = _engine(plan, tmp_path / "s", only=only)
+    _run(engine, recorder)
+    first_now, first = sensor.seen[0]
+    assert (first.trials_total, first.trials_done) == (3, 0 if only is None else 1)
+    assert all(snap.now_s == pytest.approx(now) for now, snap in sensor.seen)
+    end = engine.status.snapshot()
+    assert (end.phase, end.trial, end.trials_done) == ("done", None, 3)
+
+
+def test_relays_are_switched_off_on_the_way_out_even_without_a_fog_relay(lab, tmp_path):
+    """A profile whose fog relay is missing: the run stops at the first fog action, and the
+    compressor (left on by whatever ran before) is still switched off on the way out."""
+    plan = _protocol(lab)
+    holder = {}
+
+    def no_fog(devices, world):
+        del devices["cougher.fog"]
+        devices["cougher.compressor"].set(True)
+        holder["world"] = world
+
+    engine, recorder, _ = _engine(plan, tmp_path / "s", wrap=no_fog)
+    with pytest.raises(EngineError, match="cougher.fog"), recorder:
+        engine.run()
+    assert holder["world"].relays["compressor"] is False
