@@ -122,10 +122,6 @@ def _free_name(path: Path, suffix: str) -> Path:
     return free
 
 
-def _torn_name(path: Path) -> Path:
-    return _free_name(path, ".torn")
-
-
 class Rows:
     """The pm and events table rows of MCAP messages, as the recorder keeps them."""
 
@@ -191,7 +187,7 @@ def recover(session_dir: str | Path) -> RecoverySummary:
                                f"({what}; {summary.tear or 'the recording holds none'}); the "
                                "recording and the tables are left as they were")
         if tmp is not None:
-            summary.torn_path = _torn_name(path)
+            summary.torn_path = _free_name(path, ".torn")
             os.replace(path, summary.torn_path)
             os.replace(tmp, path)
     finally:
@@ -279,7 +275,7 @@ def previous_recording(session_dir: str | Path) -> Path | None:
         except SalvageError:
             if any((folder / name).exists() for name in (PM_NAME, EVENTS_NAME, TRIALS_NAME)):
                 raise  # the tables hold what the recording lost: a new one must not replace them
-            torn = _torn_name(path)  # nothing recorded anywhere yet: keep it, record anew
+            torn = _free_name(path, ".torn")  # nothing recorded anywhere yet: keep it, record anew
             os.replace(path, torn)
             return None
     os.replace(path, prev)

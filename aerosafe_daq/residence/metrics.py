@@ -143,8 +143,9 @@ def _block_metrics(t: np.ndarray, c: np.ndarray, params: ResidenceParams) -> dic
     peak_excess = peak - baseline
     with np.errstate(invalid="ignore", divide="ignore"):
         # no excess (peak at the baseline): 0 / 0, whatever the rounding leaves in the area
-        t_mean = np.where((area > 0) & (peak_excess > 0), moment / area, np.nan)
-        tau = np.where((area > 0) & (peak_excess > 0), area / peak_excess, np.nan)
+        some = (area > 0) & (peak_excess > 0)
+        t_mean = np.where(some, moment / area, np.nan)
+        tau = np.where(some, area / peak_excess, np.nan)
 
     k, points, k_range = _decay(ta, c, j0, ip, baseline, peak_excess, delta, params)
     return {"baseline": baseline, "noise": noise, "peak": peak, "t_peak_s": t_peak,

@@ -19,7 +19,7 @@ from aerosafe_daq.orchestrator import Engine, EngineError, RunStatus, RunTermina
 from aerosafe_daq.orchestrator.ledger import Ledger, read_ledger
 from aerosafe_daq.protocol import load_protocol
 from aerosafe_daq.recording import Recorder, Session
-from tests.integration.test_engine_sim import sim_devices
+from tests.integration.test_engine_sim import RelayOnANode, sim_devices
 
 BASELINE_S, FOG_S, RECORD_S = 3.0, 1.0, 4.0
 ROOM_UG_M3 = 5.0
@@ -270,33 +270,7 @@ def test_the_eta_leaves_out_every_pause(lab, tmp_path):
 
 
 # ---- a remote device's node going away and coming back ----------------------------------------
-class CompressorOnANode:
-    """The compressor relay on a node that goes offline once the fog is on and comes back
-    ``BACK_S`` after the engine first saw it gone (a fake wrapping the sim's relay)."""
-
-    BACK_S = 5.0
-
-    def __init__(self, inner, world):
-        self.inner, self.world, self.role = inner, world, inner.role
-        self.gone_at: float | None = None
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def health(self):
-        now = self.world.clock.now_s
-        if self.gone_at is None and self.world.relays["fog"]:
-            self.gone_at = now
-        away = self.gone_at is not None and now < self.gone_at + self.BACK_S
-        return "node pi-cougher offline (lost)" if away else None
-
-    def set(self, on):
-        if self.health():
-            from aerosafe_daq.devices.base import DeviceNotConnectedError
-
-            raise DeviceNotConnectedError("node pi-cougher offline (lost): set not sent",
-                                          role=self.role)
-        self.inner.set(on)
+BACK_S = 5.0  # the compressor's node is back this long after the engine first saw it gone
 
 
 def test_the_run_resumes_within_a_tenth_of_a_second_of_the_node_being_back(lab, tmp_path):
@@ -304,7 +278,8 @@ def test_the_run_resumes_within_a_tenth_of_a_second_of_the_node_being_back(lab, 
     plan.steps = plan.steps[:1]
 
     def wrap(devices, world):
-        devices["cougher.compressor"] = CompressorOnANode(devices["cougher.compressor"], world)
+        devices["cougher.compressor"] = RelayOnANode(devices["cougher.compressor"], world,
+                                                     after_s=0.0, for_s=BACK_S)
 
     engine, recorder, _ = _engine(plan, tmp_path / "s", wrap=wrap, node_wait_s=60.0,
                                   ask=lambda reason: pytest.fail("the operator was asked"))
@@ -318,8 +293,8 @@ def test_the_run_resumes_within_a_tenth_of_a_second_of_the_node_being_back(lab, 
     assert events.loc["pause answer", "trial"] == 0
     back_after_s = (back - paused).total_seconds()
     resumed_after_s = (resumed - paused).total_seconds()
-    back_s = CompressorOnANode.BACK_S  # the engine looks every 0.1 s while it waits
-    assert back_s - 1e-6 <= back_after_s <= back_s + 0.1 + 1e-6
+    # the engine looks every 0.1 s while it waits
+    assert BACK_S - 1e-6 <= back_after_s <= BACK_S + 0.1 + 1e-6
     assert back_after_s <= resumed_after_s <= back_after_s + 0.1 + 1e-6
 
 
